@@ -1,0 +1,173 @@
+"""The simulator's Python API: validate at the edge, then one compiled call.
+
+:class:`Simulator` evaluates whole populations over the fitness cases of an
+environment (the GP engine's batch-fitness seam) and records trajectories of
+single cases on demand (for plots and, as run logs, for the gap diagnosis).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numba
+import numpy as np
+
+from .. import tree
+from ..config import RobotConfig, SonarConfig, sonar_bearings_rad
+from ..interpreter import Program
+from . import effects as effects_mod
+from . import kernel
+from .fitness import fitness_code
+from .world import World, load_world
+
+
+def robot_params(robot: RobotConfig, sonar: SonarConfig) -> np.ndarray:
+    """The robot parameter vector of the kernels (layout ``kernel.RP_*``)."""
+    rp = np.zeros(kernel.N_RP)
+    rp[kernel.RP_RADIUS] = robot.radius_m
+    rp[kernel.RP_SPEED] = robot.speed_mps
+    rp[kernel.RP_TURN_RATE] = robot.turn_rate_rps
+    rp[kernel.RP_DT] = robot.control_period_s
+    rp[kernel.RP_T_LIMIT] = robot.time_limit_s
+    rp[kernel.RP_ABORT] = robot.abort_range_m
+    rp[kernel.RP_MAX_TR] = robot.sonar_max_m
+    rp[kernel.RP_OFFSET] = robot.sonar_offset_m
+    rp[kernel.RP_N_RAYS] = sonar.rays
+    rp[kernel.RP_HALF] = sonar.half_angle_rad
+    rp[kernel.RP_STEPS] = robot.steps_per_case
+    return rp
+
+
+@dataclass(frozen=True)
+class CaseResults:
+    """Per individual x per case outcomes of a batch evaluation."""
+
+    survival_s: np.ndarray      # (n, C)
+    rotation_sum_rad: np.ndarray
+    reason: np.ndarray          # (n, C) int8: kernel.REASON_*
+    raw_case: np.ndarray        # (n, C)
+    time_limit_s: float
+
+    @property
+    def raw(self) -> np.ndarray:
+        return self.raw_case.mean(axis=1)
+
+    @property
+    def success(self) -> np.ndarray:
+        """Survived the full time in every case (spec)."""
+        return np.all(self.reason == kernel.REASON_TIME, axis=1)
+
+    @property
+    def unbalanced_turning(self) -> np.ndarray:
+        t = np.where(self.survival_s > 0, self.survival_s, np.inf)
+        return np.minimum(np.abs(self.rotation_sum_rad) / (RobotConfig().turn_rate_rps * t), 1.0)
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """One recorded fitness case."""
+
+    t: np.ndarray            # (k,) times at which the controller ran
+    pose: np.ndarray         # (k + 1, 3) true pose; the last row is where it stopped
+    odometry: np.ndarray     # (k + 1, 3)
+    sonar: np.ndarray        # (k, 24) readings the controller saw
+    cmd: np.ndarray          # (k, 2) turn (rad/s), speed (m/s) commanded
+    survival_s: float
+    rotation_sum_rad: float
+    reason: str
+    raw: float
+    start_pose: np.ndarray = field(repr=False)
+
+
+class Simulator:
+    """Population x fitness-case evaluation in one environment.
+
+    ``cases`` is the number of fitness cases (the first start poses of the
+    environment) or an explicit (C, 3) array of start poses.  ``seed`` keys
+    the random effects (noise, crosstalk); the nominal simulator is
+    deterministic.  ``threads`` (None = numba's default) never changes results.
+    """
+
+    def __init__(self, world: World | str = "corridor", cases: int | np.ndarray = 3,
+                 robot: RobotConfig = RobotConfig(), sonar: SonarConfig = SonarConfig(),
+                 effects: Sequence[effects_mod.Effect] | str = (), fitness: str = "sqrt",
+                 seed: int = 0, threads: int | None = None):
+        self.world = load_world(world) if isinstance(world, str) else world
+        if isinstance(cases, (int, np.integer)):
+            k = len(self.world.start_poses)
+            if not 1 <= int(cases) <= k:
+                raise ValueError(f"environment {self.world.name!r} lists {k} start poses; "
+                                 f"cannot run {int(cases)} fitness cases")
+            starts = self.world.start_poses[:int(cases)]
+        else:
+            starts = np.asarray(cases, dtype=np.float64)
+            if starts.ndim != 2 or starts.shape[1] != 3 or len(starts) == 0:
+                raise ValueError(f"start poses must be an array of shape (C, 3), got {starts.shape}")
+        self.starts = np.ascontiguousarray(starts, dtype=np.float64)
+        self.robot = robot
+        self.sonar = sonar
+        self.effects = effects_mod.parse_spec(effects) if isinstance(effects, str) else tuple(effects)
+        self.fx = effects_mod.pack(self.effects)
+        self.fitness = fitness
+        self.kind = fitness_code(fitness)
+        if not (isinstance(seed, (int, np.integer)) and seed >= 0):
+            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+        self.seed = int(seed)
+        self.threads = threads
+        self.rp = robot_params(robot, sonar)
+        self.bearings = sonar_bearings_rad()
+
+    @property
+    def n_cases(self) -> int:
+        return len(self.starts)
+
+    def evaluate_cases(self, population: tree.Population) -> CaseResults:
+        n, c = len(population), self.n_cases
+        survival = np.zeros((n, c))
+        rotation = np.zeros((n, c))
+        reason = np.zeros((n, c), dtype=np.int8)
+        raw = np.zeros((n, c))
+        if n:
+            old = numba.get_num_threads()
+            if self.threads is not None:
+                numba.set_num_threads(max(1, min(int(self.threads), numba.config.NUMBA_NUM_THREADS)))
+            try:
+                kernel.run_population(population.codes, population.spans, population.offsets,
+                                      self.world.arrays, self.starts, self.rp, self.bearings, self.fx,
+                                      self.seed, self.kind, survival, rotation, reason, raw)
+            finally:
+                numba.set_num_threads(old)
+        return CaseResults(survival, rotation, reason, raw, self.robot.time_limit_s)
+
+    def __call__(self, population: tree.Population, generation: int = 0):
+        """The GP engine's batch-fitness seam: raw fitness plus per-individual extras."""
+        from ..evolve import FitnessResult
+        res = self.evaluate_cases(population)
+        return FitnessResult(raw=res.raw, extras={
+            "survival_s": res.survival_s.mean(axis=1),
+            "success": res.success,
+            "unbalanced_turning": res.unbalanced_turning.mean(axis=1),
+        })
+
+    def trajectory(self, program: Program | str, case: int = 0,
+                   start_pose: np.ndarray | None = None) -> Trajectory:
+        """Record one case of one program: path, readings and commands."""
+        prog = Program.parse(program) if isinstance(program, str) else program
+        pose0 = self.starts[case] if start_pose is None else np.asarray(start_pose, dtype=np.float64)
+        n = self.robot.steps_per_case
+        rec_t = np.zeros(n)
+        rec_pose = np.zeros((n + 1, 3))
+        rec_odo = np.zeros((n + 1, 3))
+        rec_sonar = np.zeros((n, len(self.bearings)))
+        rec_cmd = np.zeros((n, 2))
+        s, r, why, k = kernel.run_case(prog.codes, prog.spans, 0, len(prog.codes), self.world.arrays,
+                                       np.ascontiguousarray(pose0), self.rp, self.bearings, self.fx,
+                                       self.seed, case, rec_t, rec_pose, rec_odo, rec_sonar, rec_cmd)
+        from .fitness import case_raw_fitness
+        raw = case_raw_fitness(s, r, self.kind, self.robot.time_limit_s, self.robot.turn_rate_rps)
+        return Trajectory(rec_t[:k].copy(), rec_pose[:k + 1].copy(), rec_odo[:k + 1].copy(),
+                          rec_sonar[:k].copy(), rec_cmd[:k].copy(), float(s), float(r),
+                          kernel.REASONS[why], float(raw), pose0.copy())
+
+    def trajectories(self, program: Program | str) -> list[Trajectory]:
+        return [self.trajectory(program, c) for c in range(self.n_cases)]
