@@ -146,6 +146,8 @@ def parse(text: str) -> np.ndarray:
         if done:
             raise ProgramSyntaxError("text after the end of the program", pos, tok)
         if tok == "(":
+            if frames and frames[-1][0] is None:
+                raise ProgramSyntaxError("a list cannot be the head of a list", pos, tok)
             frames.append([None, 0, pos])
             continue
         if tok == ")":

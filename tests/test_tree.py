@@ -1,0 +1,127 @@
+"""Programs as prefix arrays: parse/print, errors, Koza's depth and size."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from gprobot import evolve, tree
+from gprobot.tree import ProgramSyntaxError
+
+_terminals = st.sampled_from(tree.TERMINALS).map(lambda op: [op])
+
+
+def _extend(children):
+    return st.one_of(
+        st.tuples(children, children, children, children).map(lambda t: [tree.IFLTE] + t[0] + t[1] + t[2] + t[3]),
+        st.tuples(children, children).map(lambda t: [tree.PROGN2] + t[0] + t[1]))
+
+
+programs = st.recursive(_terminals, _extend, max_leaves=80).map(lambda p: np.array(p, dtype=np.uint8))
+
+
+@settings(max_examples=300, deadline=None)
+@given(programs)
+def test_parse_print_round_trip(codes):
+    text = tree.to_sexpr(codes)
+    back = tree.parse(text)
+    assert back.dtype == np.uint8 and np.array_equal(back, codes)
+    assert tree.to_sexpr(back) == text
+    # whitespace, case and comments do not matter
+    messy = "  ; a comment\n" + text.lower().replace(" ", " \n\t ") + "  ; end"
+    assert np.array_equal(tree.parse(messy), codes)
+
+
+@settings(max_examples=200, deadline=None)
+@given(programs)
+def test_spans_and_depths_are_consistent(codes):
+    sp = tree.spans(codes)
+    nd = tree.node_depths(codes)
+    assert sp[0] == len(codes)
+    for i in range(len(codes)):
+        sub = codes[i:i + sp[i]]
+        assert np.array_equal(tree.spans(sub), sp[i:i + sp[i]])          # a subtree is a tree
+        assert tree.depth(sub) == nd[i:i + sp[i]].max() - nd[i]
+    # the compiled passes of the engine agree with tree.py
+    assert np.array_equal(evolve._spans_kernel(codes), sp)
+    assert np.array_equal(evolve._node_depths_kernel(codes), nd)
+
+
+@pytest.mark.parametrize("text, size, depth", [
+    ("TL", 1, 0),                                        # a lone terminal: depth 0 (Koza counts edges)
+    ("(PROGN2 TL TR)", 3, 1),
+    ("(IFLTE FR FL TL TR)", 5, 1),                       # the paper's best individual
+    ("(PROGN2 TL (PROGN2 TR SS))", 5, 2),
+    ("(PROGN2 (PROGN2 TR SS) TL)", 5, 2),
+    ("(IFLTE FL FR (PROGN2 TL (IFLTE SS EDG MSD TR)) BM)", 11, 3),
+])
+def test_size_and_depth_hand_cases(text, size, depth):
+    codes = tree.parse(text)
+    assert tree.size(codes) == size and tree.depth(codes) == depth
+
+
+def test_depth_table_koza_vs_ecj_vs_deap():
+    # docs/gp.md: Koza and DEAP count edges, ECJ counts nodes (ECJ depth = Koza depth + 1)
+    assert tree.depth(tree.parse("TL")) == 0
+    assert tree.depth(tree.parse("(PROGN2 TL TR)")) == 1
+    chain16 = "(PROGN2 TL " * 16 + "TR" + ")" * 16
+    assert tree.depth(tree.parse(chain16)) == 16           # ECJ would call it 17
+
+
+@pytest.mark.parametrize("text, position, symbol, words", [
+    ("(FOO TL)", 1, "FOO", "unknown symbol"),
+    ("(PROGN2 TL TX)", 11, "TX", "unknown symbol"),
+    ("(PROGN2 TL", 0, "(", "unbalanced"),
+    ("(PROGN2 TL (PROGN2 TL TR)", 0, "(", "unbalanced"),
+    (")", 0, ")", "unbalanced"),
+    ("(PROGN2 TL TR))", 14, ")", "after the end"),
+    ("(PROGN2 TL)", 0, "PROGN2", "takes 2 arguments, got 1"),
+    ("(IFLTE TL TR TL TR TL)", 0, "IFLTE", "takes 4 arguments, got 5"),
+    ("(PROGN2 TL (IFLTE SS EDG MSD))", 11, "IFLTE", "takes 4 arguments, got 3"),
+    ("(TL)", 1, "TL", "terminal"),
+    ("PROGN2", 0, "PROGN2", "must be written"),
+    ("(PROGN2 TL PROGN2)", 11, "PROGN2", "must be written"),
+    ("TL TR", 3, "TR", "after the end"),
+    ("(PROGN2 TL TR) x", 15, "x", "after the end"),
+    ("()", 0, "()", "empty list"),
+    ("((PROGN2 TL TR) TL)", 1, "(", "head of a list"),
+    ("", 0, "", "empty program"),
+    ("   ; only a comment\n", 0, "", "empty program"),
+])
+def test_malformed_programs_name_position_and_symbol(text, position, symbol, words):
+    with pytest.raises(ProgramSyntaxError) as info:
+        tree.parse(text)
+    err = info.value
+    assert (err.position, err.symbol) == (position, symbol)
+    assert words in str(err) and f"position {position}" in str(err)
+    assert isinstance(err, ValueError)
+
+
+def test_invalid_opcode_arrays_are_refused():
+    for bad in ([tree.PROGN2, tree.TL], [tree.TL, tree.TR], [], [99]):
+        with pytest.raises(tree.InvalidProgramError):
+            tree.validate(np.array(bad, dtype=np.uint8))
+    with pytest.raises(tree.InvalidProgramError):
+        evolve.population_of([np.array([tree.PROGN2, tree.TL], np.uint8)])
+
+
+def test_deep_chain_parses_prints_and_measures_without_recursion():
+    text = "(PROGN2 TL " * 5000 + "TR" + ")" * 5000
+    codes = tree.parse(text)
+    assert tree.depth(codes) == 5000 and tree.size(codes) == 10001
+    assert tree.to_sexpr(codes) == text
+    assert tree.spans(codes)[0] == 10001
+
+
+def test_population_arrays():
+    texts = ["(IFLTE FR FL TL TR)", "SS", "(PROGN2 TL (PROGN2 TR SS))"]
+    pop = tree.Population.from_sexprs(texts)
+    assert len(pop) == 3 and [pop.sexpr(i) for i in range(3)] == texts
+    assert pop.sizes().tolist() == [5, 1, 5] and pop.depths().tolist() == [1, 0, 2]
+    assert pop.offsets.tolist() == [0, 5, 6, 11]
+    fast = evolve.population_of(pop.programs())
+    for name in ("codes", "spans", "offsets"):
+        assert np.array_equal(getattr(fast, name), getattr(pop, name))
+    assert evolve.program_depths(pop).tolist() == [1, 0, 2]
+    assert pop.subset([2, 0]).sexpr(0) == texts[2]
