@@ -57,20 +57,37 @@ def make_rng(seed: int) -> np.random.Generator:
 # --- small array kernels (measuring only; evaluation is interpreter.execute) --
 @numba.njit(cache=True)
 def _spans_kernel(codes):
-    """Subtree sizes; works on one program or on a concatenation of programs."""
+    """Subtree sizes of one valid program (or of a concatenation of valid programs)."""
+    out, _ = _checked_spans_kernel(codes, np.array([0, len(codes)], np.int64))
+    return out
+
+
+@numba.njit(cache=True)
+def _checked_spans_kernel(codes, offsets):
+    """Subtree sizes of concatenated programs, and whether each is exactly one tree."""
     n = len(codes)
     out = np.empty(n, np.int32)
     stack = np.empty(n + 1, np.int64)
-    sp = 0
-    for i in range(n - 1, -1, -1):
-        s = 1
-        for _ in range(_ARITY[codes[i]]):
-            sp -= 1
-            s += stack[sp]
-        out[i] = s
-        stack[sp] = s
-        sp += 1
-    return out
+    ok = True
+    for k in range(len(offsets) - 1):
+        sp = 0
+        for i in range(offsets[k + 1] - 1, offsets[k] - 1, -1):
+            op = codes[i]
+            if op >= _N_PRIMITIVES:
+                return out, False
+            a = _ARITY[op]
+            if sp < a:
+                return out, False
+            s = 1
+            for _ in range(a):
+                sp -= 1
+                s += stack[sp]
+            out[i] = s
+            stack[sp] = s
+            sp += 1
+        if sp != 1:
+            ok = False
+    return out, ok
 
 
 @numba.njit(cache=True)
@@ -169,13 +186,20 @@ def population_of(programs: Sequence[np.ndarray]) -> tree.Population:
         codes = np.concatenate(progs)
     else:
         codes = np.zeros(0, np.uint8)
-    if len(codes) and codes.max() >= tree.N_OPCODES:
-        raise tree.InvalidProgramError(f"unknown opcode {int(codes.max())}")
-    sp = _spans_kernel(codes) if len(codes) else np.zeros(0, np.int32)
-    for i, p in enumerate(progs):   # each program must be exactly one tree
-        if len(p) == 0 or sp[offsets[i]] != len(p):
-            raise tree.InvalidProgramError(f"program {i} is not exactly one tree")
+    sp, ok = _checked_spans_kernel(codes, offsets)
+    if not ok:
+        bad = next(i for i, p in enumerate(progs) if not _is_tree(p))
+        tree.validate(progs[bad])           # raises InvalidProgramError saying why
+        raise tree.InvalidProgramError(f"program {bad} is not exactly one tree")
     return tree.Population(codes, sp, offsets)
+
+
+def _is_tree(codes: np.ndarray) -> bool:
+    try:
+        tree.validate(codes)
+    except tree.InvalidProgramError:
+        return False
+    return True
 
 
 def program_depths(population: tree.Population) -> np.ndarray:
