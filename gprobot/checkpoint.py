@@ -149,6 +149,10 @@ def load(path: Path | str) -> Checkpoint:
     if not path.is_file():
         raise errors.UsageError(f"{path}: no checkpoint there",
                                 hint="give the output directory of an earlier run")
+    with open(path, "rb") as f:
+        magic = f.read(4)
+    if magic != b"PK\x03\x04":                    # every .npz is a zip archive
+        raise _refuse(path, "not an .npz (zip) file" + (" (empty)" if not magic else ""))
     try:
         with np.load(path, allow_pickle=False) as z:
             missing = [k for k in (*_ARRAYS, "sha256") if k not in z.files]
