@@ -1,0 +1,83 @@
+"""Helpers shared by the subcommands (light: nothing here imports numba)."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from ..errors import UsageError
+
+JSON_SCHEMA = 1
+
+
+def read_program(text_or_path: str) -> str:
+    """An s-expression given on the command line, or the path of a file holding one."""
+    s = text_or_path.strip()
+    if s.startswith("(") or s.upper() in ("FL", "FM", "FR", "BL", "BM", "BR", "SS", "EDG", "MSD",
+                                         "TL", "RHALT", "TR"):
+        return s
+    p = Path(text_or_path)
+    if p.is_file():
+        try:
+            return p.read_text(encoding="utf-8").strip()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise UsageError(f"cannot read program file {p}: {exc}") from None
+    raise UsageError(f"{text_or_path!r} is neither an s-expression nor a program file",
+                     hint="quote the program, e.g. '(IFLTE FR FL TL TR)'")
+
+
+def parse_program(text: str, origin: str = "program"):
+    """Parse with the position of any error in the message (UsageError, exit 2)."""
+    from ..interpreter import Program
+    from ..tree import ProgramSyntaxError
+    try:
+        return Program.parse(text)
+    except ProgramSyntaxError as exc:
+        raise UsageError(f"{origin}: {exc}") from None
+
+
+def positive_int(value: str) -> int:
+    try:
+        n = int(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value!r}")
+    return n
+
+
+def seed_int(value: str) -> int:
+    try:
+        n = int(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer seed, got {value!r}") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer seed, got {value!r}")
+    return n
+
+
+def load_world_or_fail(name: str):
+    from ..sim.world import list_worlds, load_world
+    try:
+        return load_world(name)
+    except FileNotFoundError:
+        raise UsageError(f"unknown environment {name!r}; known: {', '.join(list_worlds())}") from None
+
+
+def print_json(doc: dict) -> None:
+    json.dump({"schema": JSON_SCHEMA, **doc}, sys.stdout, indent=2, default=float)
+    sys.stdout.write("\n")
+
+
+def add_sim_options(p: argparse.ArgumentParser, cases_default: int = 3) -> None:
+    p.add_argument("--env", default="corridor", metavar="ENV",
+                   help="environment id (corridor, large) or path of an environment file (default: corridor)")
+    p.add_argument("--fitness-cases", type=positive_int, default=cases_default, metavar="N",
+                   help=f"number of fitness cases: the first N start poses of the environment (default: {cases_default})")
+    p.add_argument("--fitness", choices=("sqrt", "cubed"), default="sqrt",
+                   help="raw fitness per case: sqrt = 1 - D(1 - sqrt(R_s)) (paper 4.2, default), "
+                        "cubed = 1 - D(1 - R_s)^3 (paper Fig. 6)")
+    p.add_argument("--effects", default="none", metavar="SPEC",
+                   help="unmodelled effects to add to the simulator, e.g. 'specular:critical_deg=20;"
+                        "latency:latency_s=0.3' (default: none, the nominal simulator)")

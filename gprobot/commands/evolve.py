@@ -1,0 +1,161 @@
+"""``gprobot evolve``: a GP run in the simulator (or on a robot), checkpointed every generation."""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from . import common
+
+DEFAULT_SEED = 1
+
+
+def register(p: argparse.ArgumentParser) -> None:
+    p.description = ("Evolve a corridor-following controller with Koza-style tree GP. The defaults are "
+                     "the paper's simulated setup: the small corridor, 3 fitness cases, population 75, "
+                     "50 generations, fitness 1 - D(1 - sqrt(R_s)).")
+    common.add_sim_options(p)
+    p.add_argument("--population", type=common.positive_int, default=None, metavar="N",
+                   help="population size (default: 75, the paper's)")
+    p.add_argument("--generations", type=common.positive_int, default=None, metavar="N",
+                   help="number of generations (default: 50, the paper's)")
+    p.add_argument("--elitism", type=int, default=None, metavar="K",
+                   help="copy the best K unchanged into each generation (default: 0, as the paper)")
+    p.add_argument("--seed", type=common.seed_int, default=None,
+                   help=f"one seed fixes the whole run (default: {DEFAULT_SEED})")
+    p.add_argument("--out", metavar="DIR", help="run directory (default: runs/evolve-<time>-seed<seed>)")
+    p.add_argument("--threads", type=common.positive_int, default=None, metavar="N",
+                   help="worker threads for the simulator (default: all cores); never changes results")
+    p.add_argument("--resume", metavar="DIR",
+                   help="continue the run in DIR with the settings stored there (give no other settings)")
+    p.add_argument("--robot", metavar="URL",
+                   help="evaluate on a B21r (or the emulator) at this serial URL instead of the simulator")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+_SETTING_FLAGS = ("env", "fitness_cases", "fitness", "effects", "population", "generations", "elitism",
+                  "seed", "out", "robot")
+
+
+def _check_resume_alone(args, parser_defaults) -> None:
+    from ..errors import UsageError
+    given = [f"--{k.replace('_', '-')}" for k in _SETTING_FLAGS
+             if getattr(args, k) != parser_defaults.get(k)]
+    if given:
+        raise UsageError(f"--resume continues a run with its stored settings; do not also give {', '.join(given)}")
+
+
+def _settings_from(args) -> tuple[dict, "GPConfig", int]:  # noqa: F821
+    from ..config import GPConfig
+    from ..sim.effects import format_spec, parse_spec
+    from ..errors import UsageError
+    cfg = GPConfig()
+    overrides = {"fitness": args.fitness, "fitness_cases": args.fitness_cases}
+    if args.population is not None:
+        overrides["population"] = args.population
+    if args.generations is not None:
+        overrides["generations"] = args.generations
+    if args.elitism is not None:
+        overrides["elitism"] = args.elitism
+    try:
+        import dataclasses
+        cfg = dataclasses.replace(cfg, **overrides)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    settings = {"env": args.env, "effects": format_spec(parse_spec(args.effects)), "robot": args.robot}
+    seed = DEFAULT_SEED if args.seed is None else args.seed
+    return settings, cfg, seed
+
+
+def _fitness_for(settings: dict, cfg, seed: int, threads, out_dir: Path):
+    from ..errors import UsageError
+    from ..sim.simulator import Simulator
+    if settings.get("robot"):
+        try:
+            from ..b21.robot_fitness import make_robot_fitness
+        except ImportError:
+            raise UsageError("evolution on a robot is not available in this installation") from None
+        return make_robot_fitness(settings["robot"], out_dir, cfg.fitness_cases, settings["env"],
+                                  fitness=cfg.fitness)
+    world = common.load_world_or_fail(settings["env"])
+    try:
+        return Simulator(world, cases=cfg.fitness_cases, effects=settings["effects"], fitness=cfg.fitness,
+                         seed=seed, threads=threads)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def run(args: argparse.Namespace) -> int:
+    from .. import checkpoint as ckpt
+    from .. import evolve
+    from ..errors import UsageError
+
+    if args.resume:
+        defaults = {"env": "corridor", "fitness_cases": 3, "fitness": "sqrt", "effects": "none"}
+        _check_resume_alone(args, defaults)
+        out_dir = Path(args.resume)
+        state = ckpt.load(out_dir / ckpt.FILENAME)
+        cfg, seed, settings = state.config, state.seed, state.settings or {}
+        if "env" not in settings:
+            raise UsageError(f"{out_dir}: the checkpoint was not written by 'gprobot evolve' (no settings)")
+    else:
+        settings, cfg, seed = _settings_from(args)
+        out_dir = Path(args.out) if args.out else Path("runs") / f"evolve-{time.strftime('%Y%m%d-%H%M%S')}-seed{seed}"
+        if (out_dir / ckpt.FILENAME).exists():
+            raise UsageError(f"{out_dir} already holds a run", hint=f"continue it with: gprobot evolve --resume {out_dir}")
+        try:
+            out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise UsageError(f"cannot create run directory {out_dir}: {exc.strerror or exc}") from None
+    fitness = _fitness_for(settings, cfg, seed, args.threads, out_dir)
+
+    bar = None
+    if not args.no_progress:
+        from tqdm import tqdm
+        done = 0 if not args.resume else state.generation + 1
+        bar = tqdm(total=cfg.generations, initial=done, desc="generations", unit="gen", file=sys.stderr,
+                   dynamic_ncols=True, leave=True)
+
+    def progress(g, stats):
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(best_adj=f"{stats['best_so_far_adjusted']:.4f}",
+                            survival=f"{stats.get('mean_survival_s', float('nan')):.0f}s")
+
+    t0 = time.perf_counter()
+    try:
+        result = evolve.run(cfg, fitness, seed, out_dir, resume=bool(args.resume), progress=progress,
+                            settings=None if args.resume else settings)
+    finally:
+        if bar is not None:
+            bar.close()
+    wall = time.perf_counter() - t0
+    _summary(result, cfg, settings, seed, out_dir, wall)
+    return 0
+
+
+def _summary(result, cfg, settings, seed, out_dir: Path, wall_s: float) -> None:
+    from ..commands.eval import evaluate
+    last = result.history[-1]
+    if result.already_finished:
+        print(f"run in {out_dir} had already finished all {result.generations} generations")
+    where = f"robot {settings['robot']}" if settings.get("robot") else f"simulator, {settings['env']}"
+    print(f"gprobot evolve: {where}, {cfg.fitness_cases} case(s), fitness {cfg.fitness}, "
+          f"population {cfg.population}, {result.generations} generations, seed {seed}, effects {settings.get('effects', 'none')}")
+    prog = result.best_program
+    print(f"best      {prog if len(prog) <= 300 else prog[:297] + '...'}")
+    print(f"          found in generation {result.best_generation}; raw {result.best_raw:.6f}, "
+          f"adjusted {result.best_adjusted:.6f}")
+    if not settings.get("robot"):
+        doc, _, _ = evaluate(prog, settings["env"], cfg.fitness_cases, cfg.fitness,
+                             settings.get("effects", "none"), seed)
+        print(f"          size {doc['size']}, depth {doc['depth']}, successful: {'yes' if doc['successful'] else 'no'}")
+        for c in doc["cases"]:
+            print(f"          case {c['case']}: survived {c['survival_s']:.1f} s, R_s {c['R_s']:.3f}, {c['reason']}")
+    print(f"last gen  best adjusted {last['best_adjusted']:.4f}, mean adjusted {last['mean_adjusted']:.4f}, "
+          f"mean size {last['mean_size']:.1f}" +
+          (f", mean survival {last['mean_survival_s']:.1f} s" if "mean_survival_s" in last else ""))
+    if wall_s > 0:
+        print(f"time      {wall_s:.1f} s")
+    print(f"records   {out_dir}/stats.jsonl, {out_dir}/best.sexpr, {out_dir}/checkpoint.npz")
