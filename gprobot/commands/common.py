@@ -58,11 +58,9 @@ def seed_int(value: str) -> int:
 
 
 def load_world_or_fail(name: str):
-    from ..sim.world import list_worlds, load_world
-    try:
-        return load_world(name)
-    except FileNotFoundError:
-        raise UsageError(f"unknown environment {name!r}; known: {', '.join(list_worlds())}") from None
+    """The environment by id or path; the loader's UsageError names what is wrong."""
+    from ..sim.world import load_world
+    return load_world(name)
 
 
 def print_json(doc: dict) -> None:
