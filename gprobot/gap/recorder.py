@@ -1,0 +1,196 @@
+"""Pseudo-reality recorder: run logs from a simulator that carries hidden effects.
+
+A pseudo-reality (Ligot & Birattari 2020) is the nominal simulator plus
+unmodelled effects from :mod:`gprobot.sim.effects`.  :func:`record` drives
+controllers in it and writes one run log per case, exactly as the B21 bridge
+would (``shared/spec/runlog.md``): the readings the controller saw, the
+commands it issued, odometry (with the drift of the ``odometry`` effect, if
+any) and, when asked, a tracker pose with a little Gaussian noise.  The logs
+never name the effects: those go only into a sealed truth file
+(:mod:`gprobot.gap.truth`) kept outside the log directory.
+
+:func:`draw_blind` draws effects and magnitudes from a seed, for blind
+validation: null, one library effect, a pair, or an effect outside the
+library (sonar cross-talk).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from .. import runlog
+from ..config import RobotConfig
+from ..errors import UsageError
+from ..sim import effects as fx
+from ..sim import kernel
+from ..sim.simulator import Simulator
+from ..sim.world import World, load_world
+from . import truth as truth_mod
+
+#: tracker noise used when asked for a tracker without a sigma (m, rad)
+TRACKER_SIGMA = (0.005, 0.005)
+
+#: magnitudes drawn by --blind, per effect: (low, high) per parameter, or a
+#: list of such alternatives (e.g. slower or faster than nominal).  They span
+#: from barely noticeable to strong, so the validation can measure the
+#: detectability threshold.
+BLIND_MAGNITUDES: dict[str, dict] = {
+    "specular": {"critical_deg": [(10.0, 50.0)], "multipath": [(0, 1)]},
+    "beam": {"half_deg": [(5.0, 10.0), (20.0, 40.0)]},
+    "noise": {"sigma_m": [(0.003, 0.05)], "rel": [(0.0, 0.03)]},
+    "ring": {"period_s": [(0.2, 1.5)]},
+    "blind": {"min_m": [(0.15, 0.5)]},
+    "latency": {"latency_s": [(0.1, 1.0)]},
+    "turn_gain": {"gain": [(0.6, 0.95), (1.05, 1.4)]},
+    "speed": {"scale": [(0.6, 0.95), (1.05, 1.3)], "decay_per_min": [(0.0, 0.0), (0.0, 0.05)]},
+    "accel": {"rot_rps2": [(0.3, 3.0)], "trans_mps2": [(0.0, 0.0)]},
+    "odometry": {"distance": [(-0.08, -0.01), (0.01, 0.08)], "heading": [(-0.08, -0.01), (0.01, 0.08)]},
+    "crosstalk": {"p": [(0.05, 0.4)]},
+}
+BLIND_KINDS = ("null", "single", "pair", "outside")
+
+
+def draw_effect(name: str, rng: np.random.Generator, level: float | None = None) -> fx.Effect:
+    """One effect with magnitudes drawn from :data:`BLIND_MAGNITUDES`.
+
+    ``level`` in [0, 1] (None = uniform draw) places every parameter at that
+    fraction of its drawn interval, for magnitude sweeps.
+    """
+    cls = fx.EFFECTS[name]
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        alts = BLIND_MAGNITUDES[name][f.name]
+        lo, hi = alts[int(rng.integers(len(alts)))]
+        u = rng.uniform() if level is None else float(level)
+        if f.type in (int, "int"):
+            kwargs[f.name] = int(rng.integers(int(lo), int(hi) + 1))
+        else:
+            kwargs[f.name] = float(round(lo + u * (hi - lo), 4))
+    return cls(**kwargs)
+
+
+def draw_blind(seed: int, kind: str | None = None) -> tuple[str, tuple[fx.Effect, ...]]:
+    """Draw a pseudo-reality from ``seed``: ``(kind, effects)``.
+
+    ``kind`` (None = drawn: null 15 %, single 50 %, pair 20 %, outside 15 %)
+    is one of :data:`BLIND_KINDS`.  Pairs combine two library effects of
+    different parts of the loop or of the same part.
+    """
+    rng = np.random.default_rng([int(seed), 0xB1D])
+    if kind is None:
+        kind = BLIND_KINDS[int(rng.choice(4, p=[0.15, 0.5, 0.2, 0.15]))]
+    if kind not in BLIND_KINDS:
+        raise UsageError(f"unknown blind kind {kind!r}; one of {', '.join(BLIND_KINDS)}")
+    lib = list(fx.LIBRARY)
+    if kind == "null":
+        return kind, ()
+    if kind == "single":
+        return kind, (draw_effect(lib[int(rng.integers(len(lib)))], rng),)
+    if kind == "pair":
+        a, b = rng.choice(len(lib), size=2, replace=False)
+        return kind, (draw_effect(lib[int(a)], rng), draw_effect(lib[int(b)], rng))
+    return kind, (draw_effect("crosstalk", rng),)
+
+
+def start_poses(world: World, runs: int, seed: int, radius_m: float = 0.267) -> np.ndarray:
+    """``runs`` start poses: the environment's own first, then jittered copies.
+
+    Jitter (choice): +-0.2 m along x, +-0.08 m along y, +-0.35 rad heading,
+    redrawn until the disc is at least 0.2 m clear of every wall.
+    """
+    base = world.start_poses
+    out = np.empty((runs, 3))
+    rng = np.random.default_rng([int(seed), 0x5747])
+    for r in range(runs):
+        p = base[r % len(base)].copy()
+        if r >= len(base):
+            for _ in range(200):
+                q = p + rng.uniform([-0.2, -0.08, -0.35], [0.2, 0.08, 0.35])
+                if world.free_space.contains(_point(q)) and \
+                        not kernel.in_contact(world.arrays, q[0], q[1], radius_m + 0.2):
+                    p = q
+                    break
+        out[r] = p
+    return out
+
+
+def _point(q):
+    from shapely.geometry import Point
+    return Point(float(q[0]), float(q[1]))
+
+
+def record(programs: Sequence[str], effects: Sequence[fx.Effect] | str, runs: int, log_dir: str | Path,
+           world: World | str = "corridor", seed: int = 0, tracker_sigma: tuple | None = TRACKER_SIGMA,
+           time_limit_s: float | None = None, truth_path: str | Path | None = None,
+           truth_extra: dict | None = None, first_run: int = 0, progress: bool = False) -> list[Path]:
+    """Run every program ``runs`` times in the pseudo-reality; write one log per run.
+
+    Run ``r`` of program ``p`` starts at :func:`start_poses` ``[r]`` and keys
+    its random effects on ``(seed, 1000 p + r)``.  ``tracker_sigma`` = None
+    writes odometry only.  ``truth_path`` (None: ``<log_dir>.truth.json``
+    beside the directory) receives the sealed truth.  Returns the log paths.
+    """
+    world = load_world(world) if isinstance(world, str) else world
+    effects = fx.parse_spec(effects) if isinstance(effects, str) else tuple(effects)
+    robot = RobotConfig() if time_limit_s is None else RobotConfig(time_limit_s=float(time_limit_s))
+    sim = Simulator(world, cases=1, robot=robot, effects=effects, seed=seed)
+    log_dir = Path(log_dir)
+    if log_dir.exists() and any(log_dir.glob("*.jsonl")):
+        raise UsageError(f"{log_dir} already holds run logs; record into an empty directory")
+    if runs < 1:
+        raise UsageError(f"--runs must be at least 1, got {runs}")
+    poses = start_poses(world, first_run + runs, seed, robot.radius_m)
+    rng = np.random.default_rng([int(seed), 0x7EAC])
+    sources = ["odometry"] + (["tracker"] if tracker_sigma is not None else [])
+    paths = []
+    jobs = [(p, r) for p in range(len(programs)) for r in range(first_run, first_run + runs)]
+    bar = _bar(len(jobs), progress, "record")
+    for p, r in jobs:
+        tr = sim.trajectory(programs[p], case=1000 * p + r, start_pose=poses[r])
+        header = runlog.make_header(programs[p], world.name, world.path, world.sha256, r, poses[r], robot,
+                                    "sim", sources)
+        path = log_dir / f"run-p{p:02d}-r{r:03d}.jsonl"
+        k = len(tr.t)
+        trk = None
+        if tracker_sigma is not None:
+            noise = rng.normal(size=(k, 3)) * np.array([tracker_sigma[0], tracker_sigma[0], tracker_sigma[1]])
+            trk = tr.pose[:k] + noise
+        with runlog.RunLogWriter(path, header) as log:
+            for i in range(k):
+                log.step(tr.t[i], tr.sonar[i], False, tr.cmd[i, 0], tr.cmd[i, 1],
+                         odometry=tr.odometry[i], tracker=None if trk is None else trk[i])
+            log.end(k * robot.control_period_s, tr.reason, tr.survival_s)
+        paths.append(path)
+        bar.update(1)
+    bar.close()
+    doc = {"effects": fx.format_spec(effects),
+           "effect_list": [{"name": e.name, "in_library": e.in_library, **e.magnitudes()} for e in effects],
+           "seed": int(seed), "tracker_sigma": None if tracker_sigma is None else list(tracker_sigma),
+           "logs": [p.name for p in paths], **(truth_extra or {})}
+    truth_path = Path(truth_path) if truth_path is not None else log_dir.with_name(log_dir.name + ".truth.json")
+    if truth_path.resolve().parent == log_dir.resolve():
+        raise UsageError("the truth file must not be inside the log directory")
+    truth_mod.seal(doc, truth_path)
+    return paths
+
+
+def _bar(total: int, on: bool, desc: str):
+    if on:
+        from tqdm import tqdm
+        return tqdm(total=total, desc=desc, unit="run", file=__import__("sys").stderr)
+
+    class _Null:
+        def update(self, n):
+            pass
+
+        def close(self):
+            pass
+    return _Null()
+
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and math.isfinite(v)
