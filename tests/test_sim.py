@@ -146,13 +146,16 @@ def _random_population(n, seed):
 
 
 def test_batch_equals_recorded_single_runs(corridor):
-    pop = _random_population(12, 1)
+    # the batch skips repeated cycles, recording never does: they must agree
+    pop = _random_population(24, 1)
     res = corridor.evaluate_cases(pop)
+    circling = (res.survival_s == 300.0) & (res.unbalanced_turning > 0.999)
+    assert circling.any() and not circling.all()     # both kinds of case are covered
     for i in range(len(pop)):
         for c in range(3):
             tr = corridor.trajectory(pop.sexpr(i), c)
             assert tr.survival_s == res.survival_s[i, c]
-            assert tr.rotation_sum_rad == res.rotation_sum_rad[i, c]
+            assert tr.rotation_sum_rad == pytest.approx(res.rotation_sum_rad[i, c], rel=1e-9, abs=1e-9)
             assert tr.reason == kernel.REASONS[res.reason[i, c]]
 
 

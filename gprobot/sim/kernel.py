@@ -247,6 +247,27 @@ def initial_velocity(rp, fx):
 
 
 # --- one fitness case -----------------------------------------------------
+CYCLE_TOL = 1e-9   # m and rad: states this close count as the same state
+
+
+@numba.njit(cache=True, nogil=True)
+def memoryless(fx):
+    """True when the next state is a function of (pose, command) alone: no noise,
+    no crosstalk, no ring timing, no latency, no acceleration limit, no battery
+    decay.  Only then can a repeated state be extrapolated (see :func:`run_case`)."""
+    return (fx[_FX_NOISE_ABS] == 0.0 and fx[_FX_NOISE_REL] == 0.0 and fx[_FX_XTALK] == 0.0
+            and fx[_FX_RING] == 0.0 and fx[_FX_LATENCY] == 0.0 and fx[_FX_ROT_ACC] == 0.0
+            and fx[_FX_TRANS_ACC] == 0.0 and fx[_FX_DECAY] == 0.0)
+
+
+@numba.njit(cache=True, nogil=True)
+def _same_state(pose, turn, ref):
+    d = (pose[2] - ref[2]) % (2.0 * math.pi)
+    d = min(d, 2.0 * math.pi - d)
+    return (turn == ref[3] and abs(pose[0] - ref[0]) <= CYCLE_TOL
+            and abs(pose[1] - ref[1]) <= CYCLE_TOL and d <= CYCLE_TOL)
+
+
 @numba.njit(cache=True, nogil=True)
 def run_case(codes, spans, start, size, world, pose0, rp, bearings, fx, seed, case_key,
              rec_t, rec_pose, rec_odo, rec_sonar, rec_cmd):
@@ -255,6 +276,15 @@ def run_case(codes, spans, start, size, world, pose0, rp, bearings, fx, seed, ca
     Returns ``(survival_s, rotation_sum_rad, reason, steps)``.  The ``rec_*``
     arrays record the run when they have room for every step (``rp[RP_STEPS]``
     rows); pass zero-row arrays to record nothing.
+
+    Cycle skipping (not when recording, only when :func:`memoryless`): many
+    programs, most of a random population, drive in a closed loop, e.g. a
+    constant turn traces the same circle every 9 s.  Brent's cycle detection
+    notices when the state (pose, command in force) comes back to within
+    ``CYCLE_TOL``; the case can then no longer end early, and whole periods
+    are added at once (survival = the time limit, rotation += periods x the
+    rotation of one period).  It agrees with the full simulation except when a
+    sonar reading sits within ~1e-9 m of a decision threshold.
     """
     dt = rp[RP_DT]
     n_steps = int(rp[RP_STEPS])
@@ -277,8 +307,30 @@ def run_case(codes, spans, start, size, world, pose0, rp, bearings, fx, seed, ca
     turn = 0.0
     rot_sum = 0.0
     reason = REASON_TIME
+    skip = (not record) and memoryless(fx)
+    ref = np.empty(4)            # Brent: the saved state, its step and rotation sum
+    ref[:3] = pose
+    ref[3] = turn
+    ref_k = 0
+    ref_rot = 0.0
+    power = 1
     k = 0
     while k < n_steps:
+        if skip and k > ref_k:
+            if _same_state(pose, turn, ref):
+                period = k - ref_k
+                m = (n_steps - k) // period
+                rot_sum += m * (rot_sum - ref_rot)
+                k += m * period
+                skip = False         # finish the remainder step by step
+                if k >= n_steps:
+                    break
+            elif k - ref_k == power:
+                ref[:3] = pose
+                ref[3] = turn
+                ref_k = k
+                ref_rot = rot_sum
+                power *= 2
         if in_contact(world, pose[0], pose[1], radius):
             reason = REASON_BUMP
             break
