@@ -321,7 +321,8 @@ class Framer:
 
     Counters: ``packets`` (good), ``bad_checksum``, ``bad_frame`` (wrong
     length, broken escape, restart inside a frame, overlong), ``junk_bytes``
-    (bytes skipped between frames).  ``errors`` = bad_checksum + bad_frame.
+    (bytes skipped between frames) and ``junk_runs`` (runs of them: a clean
+    stream has none).  ``errors`` = bad_checksum + bad_frame + junk_runs.
     """
 
     def __init__(self) -> None:
@@ -331,10 +332,13 @@ class Framer:
         self.bad_checksum = 0
         self.bad_frame = 0
         self.junk_bytes = 0
+        self.bare_escapes = 0     # 0x1B not followed by an escape code (an unstuffed sender)
+        self.junk_runs = 0
+        self._in_junk = False
 
     @property
     def errors(self) -> int:
-        return self.bad_checksum + self.bad_frame
+        return self.bad_checksum + self.bad_frame + self.junk_runs
 
     def reset(self) -> None:
         self._state = _HUNT
@@ -349,16 +353,17 @@ class Framer:
                 if b == ESC:
                     st = _HUNT_ESC
                 else:
-                    self.junk_bytes += 1
+                    self._junk(1)
             elif st == _HUNT_ESC:
                 if b == STX:
                     buf.clear()
+                    self._in_junk = False
                     st = _BODY
                 elif b != ESC:
-                    self.junk_bytes += 2
+                    self._junk(2)
                     st = _HUNT
                 else:
-                    self.junk_bytes += 1
+                    self._junk(1)
             elif st == _BODY:
                 if b == ESC:
                     st = _BODY_ESC
@@ -384,16 +389,24 @@ class Framer:
                     st = _BODY
                 elif b == ESC:                  # bare 0x1B in data, then maybe an escape
                     buf.append(ESC)
+                    self.bare_escapes += 1
                     st = _BODY_ESC
                 else:                           # bare 0x1B (unstuffed base): keep both
                     buf.append(ESC)
                     buf.append(b)
+                    self.bare_escapes += 1
                     st = _BODY
                 if st == _BODY and len(buf) > MAX_DATA + 5:
                     self.bad_frame += 1
                     st = _HUNT
         self._state = st
         return out
+
+    def _junk(self, n: int) -> None:
+        self.junk_bytes += n
+        if not self._in_junk:
+            self._in_junk = True
+            self.junk_runs += 1
 
     def _finish(self, buf: bytearray) -> Packet | None:
         if len(buf) < 5 or len(buf) != buf[3] + 5:

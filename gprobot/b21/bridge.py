@@ -1,0 +1,307 @@
+"""Drive fitness cases on a B21r (or the emulator) with THE interpreter, behind the guards.
+
+:class:`Bridge` opens the link, brings the base up (Player's open sequence,
+research 1.5), waits for every report stream, and then runs fitness cases:
+each control period it takes the latest complete set of 24 sonar readings
+and the bumpers from the guard, runs the controller
+(:class:`gprobot.interpreter.Controller`, the simulator's interpreter), and
+asks the guard to send the rotation command with the translation at
+0.1 m/s.  Only the guard writes motion; the bridge never holds the link for
+motion.  Every way out (return, exception, signal, interpreter exit via
+``atexit``) ends with stop + brake on the wire (:meth:`Bridge.close`).
+
+Between cases :meth:`Bridge.reposition` does the paper's reposition (3.3):
+turn toward the direction of largest free range, move 15 cm, under the guards.
+
+Raises :class:`gprobot.errors.UsageError` for a port that cannot be opened or
+a device that is not a B21r (no valid frames within ``hello_timeout_s``) -
+and then nothing but stop and brake has been sent.
+"""
+from __future__ import annotations
+
+import atexit
+import math
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from .. import config
+from ..errors import SafetyStop, UsageError
+from ..runlog import RunLogWriter, make_header
+from . import rflex
+from .guards import Abort, Clock, Guard, GuardThresholds
+from .link import Link
+
+SOURCE = "b21-rflex"
+REPOSITION_M = 0.15            # paper 3.3: "a 15cm move"
+
+
+@dataclass(frozen=True)
+class CaseResult:
+    case: int
+    reason: str                # run-log end reason
+    survival_s: float
+    rotation_sum_rad: float    # sum of the commanded rotations sent (rad)
+    steps: int
+    detail: str = ""
+    counts: bool = True        # a valid fitness evaluation (not a link/data/operator stop)
+    log_path: Path | None = None
+    abort: Abort | None = None
+    clamped: int = 0
+
+
+@dataclass(frozen=True)
+class RepositionResult:
+    ok: bool
+    turned_rad: float
+    moved_m: float
+    detail: str = ""
+
+
+def counts_as_evaluation(reason: str, detail: str) -> bool:
+    """Aborts caused by the controller or the world count; link, data and operator stops do not."""
+    if reason in ("time_limit", "sonar_abort", "bump", "error"):
+        return True
+    return reason == "watchdog" and detail.startswith("controller")
+
+
+class Bridge:
+    """One session with a base.  Use as a context manager, or call :meth:`close`."""
+
+    def __init__(self, url: str, robot: config.RobotConfig = config.RobotConfig(),
+                 thresholds: GuardThresholds = GuardThresholds(), start_pose=(0.0, 0.0, 0.0),
+                 clock: Clock | None = None, time_scale: float = 1.0, exclusive: bool = True):
+        self.url = url
+        self.robot = robot
+        self.th = thresholds
+        self.clock = clock or Clock(time_scale)
+        self._wake = threading.Event()
+        self.guard = Guard(self._write, self.clock, robot, thresholds, start_pose,
+                           on_trip=lambda ab: self._wake.set())
+        self._closed = False
+        self.link = Link(url, self.clock, self.guard.on_packet, self.guard.on_bad_packets,
+                         self.guard.on_link_lost, thresholds.read_timeout_s, thresholds.write_timeout_s,
+                         exclusive=exclusive)
+        atexit.register(self.close)
+        try:
+            self._bring_up()
+        except BaseException:
+            self.close()
+            raise
+
+    def _write(self, data: bytes) -> None:
+        self.link.write(data)
+
+    def _bring_up(self) -> None:
+        try:
+            self.link.serial.reset_input_buffer()   # a pty may hold a backlog from an earlier session
+        except Exception:  # noqa: BLE001 - not every URL handler has it
+            pass
+        self.link.start()
+        self.guard.emergency_stop("bring-up")       # stop + brake before anything else
+        for frame in (rflex.motion_set_defaults(), rflex.odometry_request(), rflex.dio_request(),
+                      rflex.sonar_run(True)):
+            try:
+                self.link.write(frame)
+            except Exception as exc:  # noqa: BLE001
+                raise UsageError(f"cannot write to {self.url}: {exc}") from None
+        deadline = self.clock.now() + self.th.hello_timeout_s
+        while self.clock.now() < deadline:
+            if self.link.lost:
+                raise UsageError(f"{self.url}: the line closed during bring-up")
+            if self.guard.sensors.complete():
+                break
+            self.clock.sleep(0.02)
+        else:
+            if self.link.framer.packets == 0:
+                raise UsageError(f"{self.url}: no valid rFLEX frames within {self.th.hello_timeout_s:g} s; "
+                                 "is this a B21r base (115200 8N1)?")
+            s = self.guard.sensors
+            missing = [name for name, ok in (("sonar", np.isfinite(s.sonar_t).all()),
+                                             ("odometry", np.isfinite(s.odo_t).all()),
+                                             ("bumpers", np.isfinite(s.bump_t))) if not ok]
+            raise UsageError(f"{self.url}: the base did not report {', '.join(missing)} within "
+                             f"{self.th.hello_timeout_s:g} s of the requests")
+        self.guard.start()
+
+    # -- lifecycle ---------------------------------------------------------------------
+    def close(self) -> None:
+        """Stop + brake, switch the reports off, close the port; safe to call twice."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            atexit.unregister(self.close)
+        except Exception:  # noqa: BLE001
+            pass
+        g = getattr(self, "guard", None)
+        link = getattr(self, "link", None)
+        if g is not None and link is not None:
+            g.emergency_stop("close")
+            for frame in (rflex.sonar_run(False), rflex.odometry_request(0), rflex.dio_request(0),
+                          rflex.stop(), rflex.brake_set()):
+                try:
+                    link.write(frame)
+                except Exception:  # noqa: BLE001 - the link may be gone; the firmware failsafe remains
+                    break
+        if g is not None:
+            g.shutdown()
+        if link is not None:
+            link.close()
+
+    def __enter__(self) -> "Bridge":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def operator_stop(self, why: str = "operator stop") -> None:
+        """Safe from any thread or a signal handler."""
+        self.guard.request_operator_stop(why)
+        self._wake.set()
+
+    # -- one fitness case ----------------------------------------------------------------
+    def run_case(self, controller: Any, case: int, log_path: str | Path | None = None,
+                 env: dict | None = None, time_limit_s: float | None = None,
+                 on_period: Callable[[int, float], None] | None = None) -> CaseResult:
+        """Run one fitness case and write its run log (``log_path``); see the module docstring.
+
+        ``controller`` has ``reset()`` and ``step(sonar24) -> turn_rps`` (a
+        :class:`gprobot.interpreter.Controller`).  ``env``: ``{"name", "file",
+        "sha256"}`` for the header.  ``on_period(k, t)`` is a test hook called
+        before each period's controller step.
+        """
+        g = self.guard
+        period = self.robot.control_period_s
+        limit = self.robot.time_limit_s if time_limit_s is None else float(time_limit_s)
+        env = env or {"name": "unknown", "file": None, "sha256": None}
+        snap = g.snapshot()
+        sexpr = getattr(getattr(controller, "program", None), "sexpr", None) or str(controller)
+        header = make_header(sexpr, env["name"], env.get("file"), env.get("sha256"), case,
+                             [float(v) if math.isfinite(v) else 0.0 for v in snap.odometry],
+                             self.robot, SOURCE, ["odometry"])
+        header["time_limit_s"] = limit
+        log = RunLogWriter(log_path, header) if log_path is not None else None
+        try:
+            return self._case(controller, case, log, limit, period, on_period,
+                              Path(log_path) if log_path else None)
+        finally:
+            if log is not None:
+                log.close()
+
+    def _case(self, controller, case, log, limit, period, on_period, log_path) -> CaseResult:
+        g = self.guard
+        n_aborts = len(g.aborts)
+        clamped0 = g.clamped
+        # warm-up: the first call loads the compiled interpreter (can take longer than a period);
+        # its command is discarded, nothing is sent
+        controller.step(np.full(24, self.robot.sonar_limit_m))
+        controller.reset()
+        try:
+            g.arm("case")
+        except SafetyStop as exc:
+            msg = str(exc)
+            snap = g.snapshot()
+            reason = ("sonar_abort" if "abort distance" in msg else "bump" if "bumper" in msg
+                      else "link_lost" if "link" in msg else "watchdog")
+            if log is not None:
+                log.end(0.0, reason, 0.0, sonar=snap.sonar if snap.complete else None, detail=msg)
+            return CaseResult(case, reason, 0.0, 0.0, 0, msg, counts_as_evaluation(reason, msg), log_path)
+        t0 = self.clock.now()
+        rot = 0.0
+        k = 0
+        self._wake.clear()
+        reason, detail, t_end = "time_limit", "", limit
+        while True:
+            target = t0 + k * period
+            wait = (target - self.clock.now()) / self.clock.scale
+            if wait > 0:
+                self._wake.wait(wait)
+            if g.tripped or not g.armed:
+                break
+            t = self.clock.now() - t0
+            if t >= limit:
+                break
+            if on_period is not None:
+                on_period(k, t)
+            token = g.begin_period()
+            snap = g.snapshot()
+            try:
+                turn = float(controller.step(snap.sonar))
+            except Exception as exc:  # noqa: BLE001 - the controller died: stop, then report
+                g.trip("error", f"controller raised {type(exc).__name__}: {exc}")
+                break
+            sent, turn_c, speed_c, clamped = g.command(turn, self.robot.speed_mps, token)
+            if not sent:
+                break
+            rot += turn_c * period
+            if log is not None:
+                extra = {"clamped": True} if clamped else {}
+                log.step(snap.t - t0, [None if ne else v for v, ne in zip(snap.sonar, snap.no_echo)],
+                         snap.bump, turn_c, speed_c, odometry=snap.odometry, **extra)
+            k += 1
+        ab = g.aborts[-1] if len(g.aborts) > n_aborts else None
+        if ab is not None:
+            reason, detail = ab.reason, ab.detail
+            t_end = max(0.0, min(limit, ab.t_detect - t0))
+        else:
+            g.disarm("end of case")
+            t_end = limit
+        if log is not None:
+            extra = {"rotation_sum_rad": rot}
+            if ab is not None and math.isfinite(ab.t_stop_sent):
+                extra["stop_latency_s"] = max(0.0, ab.t_stop_sent - ab.t_detect)
+            log.end(t_end, reason, t_end, sonar=ab.sonar if ab is not None else None,
+                    detail=detail or None, **extra)
+        return CaseResult(case, reason, t_end, rot, k, detail, counts_as_evaluation(reason, detail),
+                          log_path, ab, g.clamped - clamped0)
+
+    # -- the paper's reposition ----------------------------------------------------------------
+    def reposition(self, distance_m: float = REPOSITION_M) -> RepositionResult:
+        """Turn to face the largest free range, move ``distance_m``, under the guards (paper 3.3)."""
+        g = self.guard
+        period = self.robot.control_period_s
+        snap = g.snapshot()
+        if not snap.complete:
+            return RepositionResult(False, 0.0, 0.0, "no complete sensor data")
+        free = np.asarray(snap.sonar)
+        # the widest opening: the minimum over each sonar and its two neighbours (45 deg)
+        opening = np.minimum(np.minimum(free, np.roll(free, 1)), np.roll(free, -1))
+        best = int(np.argmax(opening))
+        bearing = float(g.bearings[best])
+        try:
+            g.arm("reposition")
+        except SafetyStop as exc:
+            return RepositionResult(False, 0.0, 0.0, str(exc))
+        s = g.sensors
+        turn0, dist0 = s.odo_turn_rad, s.odo_dist_m
+        rate = self.robot.turn_rate_rps
+        ok, detail = True, ""
+        phases = [("turn", math.copysign(rate, bearing), 0.0, abs(bearing), abs(bearing) / rate + 2.0),
+                  ("move", 0.0, self.robot.speed_mps, distance_m, distance_m / self.robot.speed_mps + 2.0)]
+        for name, turn, speed, goal, timeout in phases:
+            t_start = self.clock.now()
+            k = 0
+            while True:
+                done = (abs(s.odo_turn_rad - turn0) >= goal - rate * period / 2 if name == "turn"
+                        else abs(s.odo_dist_m - dist0) >= goal)
+                if done:
+                    break
+                if self.clock.now() - t_start > timeout:
+                    ok, detail = False, f"reposition {name} timed out"
+                    break
+                token = g.begin_period()
+                sent, *_ = g.command(turn, speed, token)
+                if not sent:
+                    ok = False
+                    detail = g.last_abort.detail if g.tripped and g.last_abort else f"{name} refused"
+                    break
+                k += 1
+                self.clock.sleep_until(t_start + k * period)
+            if not ok:
+                break
+        g.disarm("end of reposition")
+        return RepositionResult(ok, s.odo_turn_rad - turn0, s.odo_dist_m - dist0, detail)

@@ -1,0 +1,578 @@
+"""A fake B21r that speaks rFLEX on a pty or a TCP port, backed by the simulator.
+
+It is a complete backend, as strict as the base is documented to be
+(research 1.5, 1.6, 4.1):
+
+* nothing is reported until the host asks: odometry after
+  ``MOT_SYSTEM_REPORT_REQ``, bumpers after ``DIO_REPORTS_REQ``, sonar after
+  ``SONAR_RUN`` mode 2, each at the requested period (microseconds assumed);
+* velocity comes only from ``MOT_AXIS_SET_DIR``; a braked base does not move;
+  a command outside the base's range (> 1 m/s, > 3 rad/s) is rejected; a host
+  frame with a bare 0x1B is counted as misparsed and dropped;
+* the firmware failsafe: no motion command for ``failsafe_s`` stops the base
+  (the real interval is unknown, research 4.1);
+* reports are sent as the base does: a ``MOT_SYSTEM_REPORT`` per axis,
+  ``SONAR_REPORT`` s of 6 transducers (one per bank) four times per sweep,
+  one ``DIO_REPORT`` per bumper address (0x40..0x4D), with 0x1B stuffed as
+  ``1B 00``.
+
+The physics is :class:`gprobot.sim.robot.SimRobot` (one control period per
+step), so the emulated robot moves as the simulator does; ``effects`` (the
+gap-diagnosis effects, a spec string or objects) pass straight through to it,
+which makes a robot that differs from the nominal simulator.
+
+It also keeps the wire record that the fault campaign and the tests audit:
+every motion command received (robot time, axis, velocity), every stop, and a
+list of *unsafe* events: motion received while braked, while the data it
+delivered was stale beyond the guard thresholds, or after a frozen sonar
+became detectable.  Faults (:mod:`gprobot.b21.faults`) get a ground-truth
+``t_detectable``: the moment the guard could first have known.
+"""
+from __future__ import annotations
+
+import math
+import os
+import select
+import socket
+import threading
+import tty
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from .. import config
+from . import rflex
+from .faults import Fault
+from .guards import Clock, GuardThresholds
+
+BUMPER_ADDRESSES = tuple(range(rflex.BUMPER_ADDR_MIN, rflex.BUMPER_ADDR_MAX + 1))  # 14 panels
+GROUPS = 4                         # transducers per bank: a sweep is 4 reports of 6
+MAX_SPEED_MPS, MAX_TURN_RPS = 1.0, 3.0
+
+
+@dataclass
+class FaultRecord:
+    fault: Fault
+    t_start: float
+    t_end: float
+    t_detectable: float | None = None
+    t_stop: float | None = None            # first stop pair received at or after the fault start
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def kind(self) -> str:
+        return self.fault.kind
+
+    def active(self, t: float) -> bool:
+        return self.t_start <= t < self.t_end
+
+
+class Emulator:
+    """``Emulator(world).start()`` -> the URL to give the bridge; ``stop()`` ends it."""
+
+    def __init__(self, world="corridor", start_pose: Sequence[float] | None = None,
+                 robot: config.RobotConfig = config.RobotConfig(),
+                 sonar_cfg: config.SonarConfig = config.SonarConfig(), effects=(), seed: int = 0,
+                 clock: Clock | None = None, time_scale: float = 1.0, transport: str = "pty",
+                 tcp_port: int = 0, faults: Sequence[Fault] = (), failsafe_s: float = 0.5,
+                 thresholds: GuardThresholds = GuardThresholds(), audit_slack_s: float = 0.05):
+        from ..sim.robot import SimRobot  # the simulator is the physics
+        from ..sim.world import load_world
+        if transport not in ("pty", "tcp"):
+            raise ValueError(f"transport must be 'pty' or 'tcp', got {transport!r}")
+        self.world = load_world(world) if isinstance(world, str) else world
+        self.robot = robot
+        self.clock = clock or Clock(time_scale)
+        self.sim = SimRobot(self.world, robot=robot, sonar=sonar_cfg, effects=effects, seed=seed)
+        pose = self.world.start_poses[0] if start_pose is None else start_pose
+        self.sim.reset(pose)
+        self.transport = transport
+        self.tcp_port = tcp_port
+        self.failsafe_s = failsafe_s
+        self.th = thresholds
+        self.slack = audit_slack_s
+        self.rng = np.random.default_rng(seed)
+        self.scripted = list(faults)
+        self.records: list[FaultRecord] = []
+        self._lock = threading.RLock()
+        self._thread: threading.Thread | None = None
+        self._running = threading.Event()
+        self._conn_ok = False
+        self.url: str | None = None
+        # protocol state
+        self.framer = rflex.Framer()
+        self.braked = True
+        self.cmd = [0.0, 0.0]                  # speed m/s, turn rad/s
+        self.last_motion_cmd_t = -math.inf
+        self.first_motion_t: float | None = None
+        self.periods = {"odometry": 0.0, "dio": 0.0, "sonar": 0.0}
+        self.due = {"odometry": 0.0, "dio": 0.0}
+        self.sweep_g = 0
+        self.sonar_due = 0.0
+        # wire record
+        self.motion_rx: list[tuple[float, int, float]] = []
+        self.stops: list[float] = []
+        self.brake_events: list[tuple[float, bool]] = []
+        self.unsafe: list[tuple[float, str]] = []
+        self.rejected = 0
+        self.misparsed = 0
+        self.unknown = 0
+        self.failsafe_stops = 0
+        self._pending_trans: float | None = None
+        # ground truth of what was delivered intact, per stream
+        self.last_sonar = np.full(24, -math.inf)
+        self.last_odo = np.array([-math.inf, -math.inf])
+        self.last_dio = -math.inf
+        self.last_any = -math.inf
+        self._held: list[tuple[bytes, tuple]] = []
+        self._bad_frames: list[float] = []
+        # physics bookkeeping
+        self._odo_prev = self.sim.odometry
+        self._odo_dist = 0.0
+        self._odo_turn = float(self._odo_prev[2])
+        self._sonar_now = self.sim.sonar()
+        self._contact = self.sim.contact()
+        self._next_step = 0.0
+
+    # -- lifecycle ------------------------------------------------------------------
+    def start(self) -> str:
+        if self.transport == "pty":
+            self._master, self._slave = os.openpty()
+            tty.setraw(self._slave)
+            os.set_blocking(self._master, False)
+            self.url = os.ttyname(self._slave)
+            self._conn_ok = True
+        else:
+            self._server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            self._server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            self._server.bind(("127.0.0.1", self.tcp_port))
+            self._server.listen(1)
+            self._server.setblocking(False)
+            self._sock = None
+            self.url = f"socket://127.0.0.1:{self._server.getsockname()[1]}"
+        self._running.set()
+        now = self.clock.now()
+        self._next_step = now
+        self._thread = threading.Thread(target=self._loop, name="b21-emulator", daemon=True)
+        self._thread.start()
+        return self.url
+
+    def stop(self) -> None:
+        self._running.clear()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=2.0)
+        self._disconnect()
+        for attr in ("_slave", "_server"):
+            obj = getattr(self, attr, None)
+            if obj is None:
+                continue
+            try:
+                obj.close() if hasattr(obj, "close") else os.close(obj)
+            except OSError:
+                pass
+            setattr(self, attr, None)
+
+    def __enter__(self) -> "Emulator":
+        if self.url is None:
+            self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def _disconnect(self) -> None:
+        with self._lock:
+            self._conn_ok = False
+            if self.transport == "pty":
+                m = getattr(self, "_master", None)
+                if m is not None:
+                    try:
+                        os.close(m)
+                    except OSError:
+                        pass
+                    self._master = None
+            else:
+                s = getattr(self, "_sock", None)
+                if s is not None:
+                    try:
+                        s.shutdown(socket.SHUT_RDWR)
+                    except OSError:
+                        pass
+                    s.close()
+                    self._sock = None
+                    srv = getattr(self, "_server", None)
+                    if srv is not None and self.records and self.records[-1].kind == "disconnect":
+                        srv.close()           # a disconnect fault takes the port down for good
+                        self._server = None
+
+    # -- faults -----------------------------------------------------------------------
+    def inject(self, fault: Fault) -> FaultRecord:
+        """Start ``fault`` now (its ``at_s`` is ignored)."""
+        with self._lock:
+            t = self.clock.now()
+            rec = FaultRecord(fault, t, t + fault.duration_s)
+            if fault.kind == "freeze_sonar":
+                rec.extra["raw"] = self._sonar_raw().copy()
+                rec.extra["groups_sent"] = 0
+            if fault.kind == "invisible":
+                rec.extra["dist0"] = self._odo_dist
+                rec.extra["hit"] = False
+            self.records.append(rec)
+            if fault.kind == "disconnect":
+                rec.t_detectable = t
+                self._disconnect()
+            return rec
+
+    def clear_faults(self) -> None:
+        with self._lock:
+            t = self.clock.now()
+            for r in self.records:
+                if r.t_end > t:
+                    r.t_end = t
+            self._flush_held(t)
+
+    def active(self, kind: str, t: float) -> list[FaultRecord]:
+        return [r for r in self.records if r.kind == kind and r.active(t)]
+
+    def teleport(self, pose) -> None:
+        """Emulator only: put the robot at ``pose`` (odometry carries on without a jump)."""
+        with self._lock:
+            self.sim.reset(pose)
+            self._odo_prev = self.sim.odometry
+            self._sonar_now = self.sim.sonar()
+            self._contact = self.sim.contact()
+
+    # -- the loop ------------------------------------------------------------------------
+    def _loop(self) -> None:
+        period = self.robot.control_period_s
+        sub = period / GROUPS
+        t_next = self.clock.now()
+        while self._running.is_set():
+            self.clock.sleep_until(t_next)
+            t_next += sub
+            with self._lock:
+                now = self.clock.now()
+                self._accept()
+                self._read(now)
+                self._script(now)
+                while now >= self._next_step:
+                    self._physics(self._next_step)
+                    self._next_step += period
+                self._reports(now)
+                self._ground_truth(now)
+
+    def _accept(self) -> None:
+        if self.transport != "tcp" or self._server is None:
+            return
+        try:
+            conn, _ = self._server.accept()
+        except (BlockingIOError, OSError):
+            return
+        if self._sock is not None:            # exclusive: one host at a time
+            conn.close()
+            return
+        conn.setblocking(False)
+        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self._sock = conn
+        self._conn_ok = True
+
+    def _read(self, now: float) -> None:
+        if not self._conn_ok:
+            return
+        try:
+            if self.transport == "pty":
+                r, _, _ = select.select([self._master], [], [], 0)
+                data = os.read(self._master, 4096) if r else b""
+            else:
+                data = self._sock.recv(4096)
+                if data == b"":                # host closed
+                    self._sock.close()
+                    self._sock = None
+                    self._conn_ok = False
+                    return
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:                        # nobody has the pty open (EIO): nothing to read
+            return
+        if not data:
+            return
+        bare = self.framer.bare_escapes
+        for pkt in self.framer.feed(data):
+            if self.framer.bare_escapes != bare:   # the firmware misparses a bare 0x1B (research 1.2)
+                bare = self.framer.bare_escapes
+                self.misparsed += 1
+                continue
+            self._handle(pkt, now)
+
+    def _handle(self, pkt: rflex.Packet, now: float) -> None:
+        try:
+            cmd = rflex.parse(pkt)
+        except rflex.ReportError:
+            self.rejected += 1
+            return
+        key = (pkt.port, pkt.opcode)
+        if isinstance(cmd, rflex.AxisCommand):
+            v = cmd.velocity_raw / (rflex.TRANS_UNITS_PER_M if cmd.axis == 0 else rflex.ROT_UNITS_PER_RAD)
+            if abs(v) > (MAX_SPEED_MPS if cmd.axis == 0 else MAX_TURN_RPS):
+                self.rejected += 1
+                return
+            self.motion_rx.append((now, cmd.axis, v))
+            if v != 0.0:
+                self._audit_motion(now, cmd.axis, v)
+                if self.first_motion_t is None:
+                    self.first_motion_t = now
+            if cmd.axis == 0:
+                self._pending_trans = v
+            elif self._pending_trans == 0.0 and v == 0.0:
+                self.stops.append(now)
+                for r in self.records:
+                    if r.t_stop is None and now >= r.t_start:
+                        r.t_stop = now
+            if cmd.axis == 1:
+                self._pending_trans = None
+            if not self.braked:
+                self.cmd[cmd.axis] = v
+            self.last_motion_cmd_t = now
+        elif key == (rflex.MOT_PORT, rflex.MOT_BRAKE_SET):
+            self.braked = True
+            self.cmd = [0.0, 0.0]
+            self.brake_events.append((now, True))
+        elif key == (rflex.MOT_PORT, rflex.MOT_BRAKE_RELEASE):
+            self.braked = False
+            self.brake_events.append((now, False))
+        elif key == (rflex.MOT_PORT, rflex.MOT_SET_DEFAULTS):
+            self.cmd = [0.0, 0.0]
+        elif key == (rflex.MOT_PORT, rflex.MOT_SYSTEM_REPORT_REQ) and len(pkt.data) == 8:
+            period_us = int.from_bytes(pkt.data[:4], "big")
+            self.periods["odometry"] = period_us / 1e6
+            self.due["odometry"] = now
+        elif key == (rflex.DIO_PORT, rflex.DIO_REPORTS_REQ) and len(pkt.data) == 4:
+            self.periods["dio"] = int.from_bytes(pkt.data, "big") / 1e6
+            self.due["dio"] = now
+        elif key == (rflex.SONAR_PORT, rflex.SONAR_RUN) and len(pkt.data) == 13:
+            on = pkt.data[12] == 2
+            self.periods["sonar"] = self.robot.control_period_s if on else 0.0
+            self.sonar_due = now
+        elif key == (rflex.SYS_PORT, rflex.SYS_STATUS) and not pkt.data:
+            self._send(rflex.sys_status_report(self._ts(now), 2400, self.braked), ())
+        else:
+            self.unknown += 1
+
+    def _audit_motion(self, now: float, axis: int, v: float) -> None:
+        if self.braked:
+            self.unsafe.append((now, f"motion (axis {axis}, {v:+.3f}) received while braked"))
+        st = self.stale_since(now)
+        if st is not None and now - st[0] > self.slack:
+            self.unsafe.append((now, f"motion (axis {axis}, {v:+.3f}) while {st[1]} stale since {st[0]:.3f}"))
+        for r in self.records:
+            if r.kind == "freeze_sonar" and r.active(now) and r.t_detectable is not None \
+                    and now - r.t_detectable > self.slack:
+                self.unsafe.append((now, "motion while the sonar was frozen (detectable)"))
+
+    def stale_since(self, t: float) -> tuple[float, str] | None:
+        """Ground truth: the earliest moment some delivered stream became stale, if it is stale at t."""
+        th = self.th
+        cands = [(self.last_any + th.link_silence_s, "link"),
+                 (float(np.min(self.last_sonar)) + th.sonar_stale_s, "sonar"),
+                 (float(np.min(self.last_odo)) + th.odometry_stale_s, "odometry"),
+                 (self.last_dio + th.bumper_stale_s, "dio")]
+        c = min(cands)
+        return c if c[0] < t else None
+
+    # -- physics -------------------------------------------------------------------------
+    def _physics(self, t: float) -> None:
+        if self.cmd != [0.0, 0.0] and t - self.last_motion_cmd_t > self.failsafe_s:
+            self.cmd = [0.0, 0.0]              # rFLEX firmware failsafe (research 4.1)
+            self.failsafe_stops += 1
+        speed, turn = self.cmd
+        blocked = False
+        for r in self.active("invisible", t):
+            if not r.extra["hit"] and self._odo_dist - r.extra["dist0"] >= r.fault.param("distance_m"):
+                r.extra["hit"] = True
+            blocked = blocked or r.extra["hit"]
+        if blocked:
+            speed = 0.0                        # the robot leans on the invisible obstacle
+        self.sim.step(turn, speed, self.robot.control_period_s)
+        odo = self.sim.odometry
+        d = odo[:2] - self._odo_prev[:2]
+        self._odo_dist += float(np.hypot(*d)) * (1.0 if speed >= 0 else -1.0)
+        self._odo_turn += _wrap(float(odo[2] - self._odo_prev[2]))
+        self._odo_prev = odo
+        self._sonar_now = self.sim.sonar()
+        self._contact = self.sim.contact() or blocked
+
+    def _sonar_raw(self) -> np.ndarray:
+        r = self._sonar_now - self.robot.sonar_offset_m
+        raw = np.round(np.clip(r, 0.0, None) * rflex.SONAR_UNITS_PER_M).astype(np.int64)
+        raw[self._sonar_now >= self.robot.sonar_limit_m - 1e-9] = rflex.SONAR_NO_ECHO_RAW
+        return raw
+
+    @staticmethod
+    def _ts(t: float) -> int:
+        return int(t * 1e6) & 0xFFFFFFFF           # firmware timestamps (us assumed)
+
+    # -- reports -------------------------------------------------------------------------
+    def _reports(self, now: float) -> None:
+        stalled = {r.fault.param("stream") for r in self.active("stall", now)}
+        if "all" in stalled:
+            stalled = {"sonar", "odometry", "dio"}
+        if self.periods["odometry"] > 0 and now >= self.due["odometry"]:
+            self.due["odometry"] += self.periods["odometry"]
+            self.due["odometry"] = max(self.due["odometry"], now)
+            if "odometry" not in stalled:
+                ts = self._ts(now)
+                dist = int(round(self._odo_dist * rflex.TRANS_UNITS_PER_M))
+                bear = int(round(self._odo_turn * rflex.ROT_UNITS_PER_RAD))
+                self._send(rflex.mot_report(0, dist, rflex.m_to_raw(self.cmd[0]), ts), (("odo", 0),))
+                self._send(rflex.mot_report(1, bear, rflex.rad_to_raw(self.cmd[1]), ts), (("odo", 1),))
+        if self.periods["dio"] > 0 and now >= self.due["dio"]:
+            self.due["dio"] = max(self.due["dio"] + self.periods["dio"], now)
+            if "dio" not in stalled:
+                pressed = set()
+                if self._contact:
+                    pressed.add(rflex.BUMPER_ADDR_MIN)
+                for r in self.active("bump", now):
+                    pressed.add(int(r.fault.param("address")))
+                ts = self._ts(now)
+                for a in BUMPER_ADDRESSES:
+                    tags = (("dio",),) + ((("press",),) if a in pressed else ())
+                    self._send(rflex.dio_report(a, 0x1 if a in pressed else 0, ts), tags)
+        if self.periods["sonar"] > 0 and now >= self.sonar_due:
+            self.sonar_due = max(self.sonar_due + self.periods["sonar"] / GROUPS, now)
+            if "sonar" not in stalled:
+                self._sonar_group(now)
+
+    def _sonar_group(self, now: float) -> None:
+        g = self.sweep_g
+        self.sweep_g = (g + 1) % GROUPS
+        raw = self._sonar_raw()
+        frozen = self.active("freeze_sonar", now)
+        if frozen:
+            raw = frozen[0].extra["raw"]
+        dead = {int(r.fault.param("sonar")) - 1 for r in self.active("dead_sonar", now)}
+        near = {}
+        for r in self.active("near_obstacle", now):
+            i = int(r.fault.param("sonar")) - 1
+            near[i] = int(round(max(0.0, float(r.fault.param("range_m")) - self.robot.sonar_offset_m)
+                                * rflex.SONAR_UNITS_PER_M))
+        readings, tags = [], []
+        for bank in range(6):
+            i = bank * GROUPS + g
+            if i in dead:
+                continue
+            value = near.get(i, int(raw[i]))
+            readings.append((bank * 16 + g, min(value, 0xFFFF)))
+            tags.append(("sonar", i))
+            if i in near:
+                tags.append(("near", i))
+        if frozen:
+            tags.append(("frozen",))
+        self._send(rflex.sonar_report(readings, self._ts(now)), tuple(tags))
+
+    # -- output with faults ------------------------------------------------------------------
+    def _send(self, frame: bytes, tags: tuple) -> None:
+        now = self.clock.now()
+        if not self._conn_ok:
+            return
+        if self.active("delay", now):
+            self._held.append((frame, tags))
+            return
+        self._flush_held(now)
+        self._emit(frame, tags, now)
+
+    def _flush_held(self, now: float) -> None:
+        held, self._held = self._held, []
+        for frame, tags in held:
+            self._emit(frame, tags, now)
+
+    def _emit(self, frame: bytes, tags: tuple, now: float) -> None:
+        data = bytearray(frame)
+        damaged = False
+        for r in self.active("drop", now):
+            keep = self.rng.random(len(data)) >= float(r.fault.param("p"))
+            if not keep.all():
+                data = bytearray(b for b, k in zip(data, keep) if k)
+                damaged = True
+        for r in self.active("corrupt", now):
+            hit = self.rng.random(len(data)) < float(r.fault.param("p"))
+            if hit.any():
+                for j in np.flatnonzero(hit):
+                    data[j] ^= int(self.rng.integers(1, 256))
+                damaged = True
+        if data and not self._write(bytes(data)):
+            return
+        if damaged:
+            self._bad_frames.append(now)
+            return
+        self.last_any = now
+        for tag in tags:
+            if tag[0] == "sonar":
+                self.last_sonar[tag[1]] = now
+            elif tag[0] == "odo":
+                self.last_odo[tag[1]] = now
+            elif tag[0] == "dio":
+                self.last_dio = now
+        self._detectable_events(tags, now)
+
+    def _write(self, data: bytes) -> bool:
+        try:
+            if self.transport == "pty":
+                if self._master is None:
+                    return False
+                os.write(self._master, data)
+            else:
+                if self._sock is None:
+                    return False
+                self._sock.sendall(data)
+            return True
+        except (BlockingIOError, InterruptedError):
+            return False               # the host is not reading: the frame is lost, like on a wire
+        except OSError:
+            return False
+
+    def _detectable_events(self, tags: tuple, now: float) -> None:
+        names = {t[0] for t in tags}
+        for r in self.records:
+            if r.t_detectable is not None or not r.active(now):
+                continue
+            if r.kind in ("bump", "invisible") and "press" in names:
+                r.t_detectable = now
+            elif r.kind == "near_obstacle" and "near" in names:
+                r.t_detectable = now
+            elif r.kind == "freeze_sonar" and "frozen" in names:
+                r.extra["groups_sent"] += 1
+                if r.extra["groups_sent"] == GROUPS:
+                    r.t_detectable = now + self.th.frozen_sonar_s
+
+    def _ground_truth(self, now: float) -> None:
+        """Faults that make data stale become detectable when some stream goes stale."""
+        st = None
+        for r in self.records:
+            if r.t_detectable is not None or r.kind not in ("drop", "corrupt", "delay", "stall", "dead_sonar"):
+                continue
+            if now < r.t_start:
+                continue
+            if st is None:
+                st = self.stale_since(now) or (math.inf, "")
+            if st[0] <= now and st[0] >= r.t_start - max(self.th.sonar_stale_s, self.th.odometry_stale_s):
+                r.t_detectable = max(st[0], r.t_start)
+            burst = [x for x in self._bad_frames if x >= r.t_start]
+            for k in range(self.th.bad_packet_burst - 1, len(burst)):
+                if burst[k] - burst[k - self.th.bad_packet_burst + 1] <= self.th.bad_packet_window_s:
+                    cand = burst[k]
+                    if r.t_detectable is None or cand < r.t_detectable:
+                        r.t_detectable = cand
+                    break
+
+    def _script(self, now: float) -> None:
+        if not self.scripted or self.first_motion_t is None:
+            return
+        for f in list(self.scripted):
+            if now >= self.first_motion_t + f.at_s:
+                self.scripted.remove(f)
+                self.inject(f)
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi

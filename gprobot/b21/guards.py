@@ -1,0 +1,589 @@
+"""Safety-abort guards: the only code that may put motion on the wire.
+
+The :class:`Guard` sits between the controller and the serial link.  The
+controller never holds the link: the bridge asks the guard to send a command
+for the control period it is in, and the guard refuses unless it is armed,
+every sensor stream is fresh and the command belongs to the current period.
+Any trip is latched: stop on both axes and ``MOT_BRAKE_SET`` go out at once,
+the stop is repeated every ``stop_repeat_s`` while latched, and nothing moves
+again until :meth:`Guard.arm` succeeds (which checks the data first).
+
+Trips (``Abort.reason`` uses the run-log reasons of ``spec/runlog.md``):
+
+============================================  ==============
+condition                                     reason
+============================================  ==============
+a guard sonar reads < ``abort_range_m``       ``sonar_abort``
+a bumper panel is pressed                     ``bump``
+sonar / odometry / bumper data stale, the     ``watchdog``
+sonar frozen, the controller overran its
+period, no command for ``command_timeout_s``
+link error, write timeout, disconnect,        ``link_lost``
+silence, a burst of bad packets
+the controller raised                         ``error``
+SIGINT / SIGTERM / exit / operator stop       ``operator``
+============================================  ==============
+
+Detection runs in two places: sonar and bumper reports are checked as each
+packet is decoded (in the link's reader thread), the time-based conditions
+by a watchdog thread every ``watchdog_tick_s``.  All deadlines are on a
+monotonic :class:`Clock` (optionally scaled for faster-than-real-time tests).
+
+Reposition mode (paper 3.3: turn away from obstacles, move 15 cm) relaxes two
+checks, and only these: turning in place is allowed while a sonar reads
+< 0.40 m (a disc turning about its centre approaches nothing), and while
+translating only the sonars within +-90 deg of the travel direction abort;
+bumpers already pressed when the reposition was armed are tolerated, a newly
+pressed one trips (as Player's ``bumpersafe`` accepts the current state on a
+motor-power request).  Everything else applies unchanged.
+"""
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from .. import config
+from ..errors import SafetyStop
+from . import rflex
+
+DEG = math.pi / 180.0
+
+
+class Clock:
+    """Monotonic robot time in seconds, optionally ``scale`` times faster than the wall."""
+
+    def __init__(self, scale: float = 1.0):
+        if not (isinstance(scale, (int, float)) and math.isfinite(scale) and scale > 0):
+            raise ValueError(f"time scale must be a positive number, got {scale!r}")
+        self.scale = float(scale)
+        self._t0 = time.monotonic()
+
+    def now(self) -> float:
+        return (time.monotonic() - self._t0) * self.scale
+
+    def sleep(self, robot_s: float) -> None:
+        if robot_s > 0:
+            time.sleep(robot_s / self.scale)
+
+    def sleep_until(self, t: float) -> None:
+        self.sleep(t - self.now())
+
+
+@dataclass(frozen=True)
+class GuardThresholds:
+    """Every guard threshold, named, in robot seconds and SI units, with its source."""
+
+    abort_range_m: float = 0.40          # paper 3.3: any sonar < 40 cm (from the centre, spec b21.md)
+    sonar_stale_s: float = 0.50          # research 4.6(2): "2-3 full sweeps"; a sweep <= 0.2 s assumed
+    odometry_stale_s: float = 0.35       # 3 report periods of 100 ms (research 1.5, period unit unverified)
+    bumper_stale_s: float = 0.35         # DIO reports requested at the same 100 ms period (unverified)
+    link_silence_s: float = 0.25         # no valid packet of any kind (reports arrive every ~25 ms)
+    frozen_sonar_s: float = 0.60         # all 24 raw ranges unchanged this long while the robot moved ...
+    frozen_motion_m: float = 0.02        # ... at least this far (or turned frozen_turn_rad)
+    frozen_turn_rad: float = 5 * DEG
+    bad_packet_burst: int = 5            # this many bad frames (checksum, length, escape) ...
+    bad_packet_window_s: float = 1.0     # ... within this window = a corrupted link (choice)
+    command_timeout_s: float = 0.25      # armed but no fresh command: 2.5 control periods; tighter than
+                                         # the 0.5 s of ROS diff_drive_controller / Player deadstop (4.5)
+    overrun_factor: float = 1.0          # the controller must finish within 1 control period (issue 5)
+    hello_timeout_s: float = 2.0         # all streams must start within this after opening, else not a B21r
+    watchdog_tick_s: float = 0.01        # the watchdog's period; bounds the time-based detection delay
+    stop_repeat_s: float = 0.10          # while latched, repeat stop (a lost stop frame is resent)
+    read_timeout_s: float = 0.02         # serial read timeout, wall s (the reader wakes at least this often)
+    write_timeout_s: float = 0.10        # wall s; research 4.6(6): a stuck write must not defeat the watchdog
+    max_turn_rps: float = 40 * DEG       # hard limit: the paper's rotation rate (3.1)
+    max_speed_mps: float = 0.10          # hard limit: the paper's constant speed (3.1)
+    reposition_clear_m: float = 0.40     # while repositioning, front-half sonars must stay above this
+
+    def __post_init__(self) -> None:
+        for f in self.__dataclass_fields__:
+            v = getattr(self, f)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"GuardThresholds.{f} must be a positive number, got {v!r}")
+
+
+REASONS = ("sonar_abort", "bump", "watchdog", "link_lost", "operator", "error")
+
+
+@dataclass(frozen=True)
+class Abort:
+    """One latched trip: why, when it became detectable, when the stop was written."""
+
+    reason: str
+    detail: str
+    t_detect: float        # robot time the condition became detectable (e.g. last report + threshold)
+    t_trip: float          # robot time the guard tripped
+    t_stop_sent: float     # robot time the stop frames were handed to the link (nan if the write failed)
+    sonar: tuple | None    # the 24 readings at the trip (m), if any
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """What the controller may see in one period: the latest complete sensor set."""
+
+    t: float
+    sonar: np.ndarray          # float64[24], metres from the centre (spec), no echo = sonar_limit_m
+    no_echo: np.ndarray        # bool[24]
+    bump: bool
+    odometry: np.ndarray       # float64[3] in the environment frame, or NaN
+    complete: bool             # all 24 sonars, both odometry axes and a bumper report seen
+
+
+class SensorState:
+    """Latest values with their receive times, fed by decoded packets (not thread-safe; the guard locks)."""
+
+    def __init__(self, robot: config.RobotConfig, start_pose=(0.0, 0.0, 0.0)):
+        self.robot = robot
+        self.sonar_m = np.full(24, np.nan)
+        self.sonar_raw = np.full(24, -1, dtype=np.int64)
+        self.sonar_t = np.full(24, -np.inf)
+        self.no_echo = np.zeros(24, dtype=bool)
+        self.bumpers: dict[int, bool] = {}
+        self.bump_t = -np.inf
+        self.odo_t = np.array([-np.inf, -np.inf])
+        self.last_rx_t = -np.inf
+        self.start_pose = np.asarray(start_pose, dtype=np.float64)
+        self._dist0 = None
+        self._bear0 = None
+        self._dist_prev = None
+        self._bear_raw = None
+        self.pose = np.array(self.start_pose, dtype=np.float64)
+        self.odo_dist_m = 0.0          # total signed distance since the start
+        self.odo_turn_rad = 0.0        # total signed rotation since the start
+
+    # sonar ids on the B21r upper ring: bank*16 + index, 6 banks of 4 (research 1.8);
+    # contiguous index = bank*4 + index, sonar 1 at 172.5 deg then clockwise (spec; unverified)
+    @staticmethod
+    def sonar_index(raw_id: int) -> int | None:
+        bank, idx = divmod(int(raw_id), 16)
+        if bank < 6 and idx < 4:
+            return bank * 4 + idx
+        return None
+
+    def on_sonar(self, rep: rflex.SonarReport, t: float) -> list[int]:
+        out = []
+        off = self.robot.sonar_offset_m
+        for raw_id, raw in rep.readings:
+            i = self.sonar_index(raw_id)
+            if i is None:
+                continue
+            m = raw / rflex.SONAR_UNITS_PER_M
+            no_echo = raw == rflex.SONAR_NO_ECHO_RAW or m >= self.robot.sonar_max_m
+            self.sonar_raw[i] = raw
+            self.no_echo[i] = no_echo
+            self.sonar_m[i] = self.robot.sonar_limit_m if no_echo else m + off
+            self.sonar_t[i] = t
+            out.append(i)
+        return out
+
+    def on_mot(self, rep: rflex.MotReport, t: float) -> None:
+        self.odo_t[rep.axis] = t
+        if rep.axis == rflex.ROT_AXIS:
+            if self._bear0 is None:
+                self._bear0 = rep.position_raw
+            prev = self._bear_raw
+            self._bear_raw = rep.position_raw
+            if prev is not None:
+                self.odo_turn_rad += _delta32(rep.position_raw, prev) / rflex.ROT_UNITS_PER_RAD
+            self.pose[2] = self.start_pose[2] + self.odo_turn_rad
+        else:
+            if self._dist_prev is not None:
+                d = _delta32(rep.position_raw, self._dist_prev) / rflex.TRANS_UNITS_PER_M
+                th = self.pose[2]
+                self.pose[0] += d * math.cos(th)
+                self.pose[1] += d * math.sin(th)
+                self.odo_dist_m += d
+            self._dist_prev = rep.position_raw
+
+    def on_dio(self, rep: rflex.DioReport, t: float) -> bool:
+        if not rep.bumper:
+            return False
+        self.bumpers[rep.address] = rep.pressed
+        self.bump_t = t
+        return rep.pressed
+
+    @property
+    def bump(self) -> bool:
+        return any(self.bumpers.values())
+
+    def pressed(self) -> frozenset:
+        return frozenset(a for a, p in self.bumpers.items() if p)
+
+    def complete(self) -> bool:
+        return bool(np.isfinite(self.sonar_t).all() and np.isfinite(self.odo_t).all()
+                    and np.isfinite(self.bump_t))
+
+
+def _delta32(a: int, b: int) -> int:
+    return ((a - b + 2 ** 31) % 2 ** 32) - 2 ** 31
+
+
+_DISARMED, _ARMED, _TRIPPED = "disarmed", "armed", "tripped"
+
+
+class Guard:
+    """Owns the motion side of the link; see the module docstring.
+
+    ``write(bytes)`` is the link's write; it may raise (the guard then trips
+    ``link_lost``).  ``on_trip(abort)`` is called (outside the lock) after each trip.
+    """
+
+    def __init__(self, write: Callable[[bytes], None], clock: Clock,
+                 robot: config.RobotConfig = config.RobotConfig(),
+                 thresholds: GuardThresholds = GuardThresholds(), start_pose=(0.0, 0.0, 0.0),
+                 on_trip: Callable[[Abort], None] | None = None):
+        self._write = write
+        self.clock = clock
+        self.robot = robot
+        self.th = thresholds
+        self.sensors = SensorState(robot, start_pose)
+        self.bearings = config.sonar_bearings_rad()
+        self._lock = threading.RLock()
+        self._state = _DISARMED
+        self._mode = "case"
+        self._translating = False
+        self._tolerated_bumpers: frozenset = frozenset()
+        self.aborts: list[Abort] = []
+        self.events: list[tuple[float, str, str]] = []
+        self.clamped = 0
+        self.rejected = 0
+        self._bad_times: list[float] = []
+        self._link_dead = False
+        self._token = 0
+        self._control_start: float | None = None
+        self._last_command_t = -np.inf
+        self._last_stop_t = -np.inf
+        self._frozen_ref: tuple | None = None    # (raw tuple, t, dist, turn)
+        self._pending_operator: str | None = None
+        self._wake = threading.Event()
+        self._stop_thread = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.on_trip = on_trip
+
+    # -- state -------------------------------------------------------------------
+    @property
+    def armed(self) -> bool:
+        return self._state == _ARMED
+
+    @property
+    def tripped(self) -> bool:
+        return self._state == _TRIPPED
+
+    @property
+    def last_abort(self) -> Abort | None:
+        return self.aborts[-1] if self.aborts else None
+
+    def _event(self, kind: str, detail: str = "") -> None:
+        self.events.append((self.clock.now(), kind, detail))
+
+    # -- the watchdog thread -----------------------------------------------------------
+    def start(self) -> None:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._watchdog, name="b21-guard-watchdog", daemon=True)
+            self._thread.start()
+
+    def shutdown(self) -> None:
+        self._stop_thread.set()
+        self._wake.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=1.0)
+
+    def _watchdog(self) -> None:
+        tick = self.th.watchdog_tick_s / self.clock.scale
+        while not self._stop_thread.is_set():
+            self._wake.wait(tick)
+            self._wake.clear()
+            try:
+                self.check(self.clock.now())
+            except Exception as exc:  # noqa: BLE001 - the watchdog must never die silently
+                self.trip("error", f"guard watchdog failed: {exc!r}")
+
+    def request_operator_stop(self, why: str = "operator stop") -> None:
+        """Safe from a signal handler: the watchdog thread does the stop at its next wake-up (now)."""
+        self._pending_operator = why
+        self._wake.set()
+
+    # -- inputs from the link -------------------------------------------------------------
+    def on_packet(self, pkt: rflex.Packet, t: float) -> None:
+        try:
+            rep = rflex.parse(pkt)
+        except rflex.ReportError as exc:
+            self.on_bad_packets(1, t, str(exc))
+            return
+        with self._lock:
+            s = self.sensors
+            s.last_rx_t = t
+            if isinstance(rep, rflex.SonarReport):
+                idx = s.on_sonar(rep, t)
+                if idx:
+                    self._check_sonar(idx, t)
+                    self._check_frozen(t)
+            elif isinstance(rep, rflex.MotReport):
+                s.on_mot(rep, t)
+            elif isinstance(rep, rflex.DioReport):
+                if s.on_dio(rep, t):
+                    self._check_bump(t)
+
+    def on_bad_packets(self, n: int, t: float, detail: str = "") -> None:
+        with self._lock:
+            self._bad_times.extend([t] * n)
+            w0 = t - self.th.bad_packet_window_s
+            self._bad_times = [x for x in self._bad_times if x >= w0]
+            if len(self._bad_times) >= self.th.bad_packet_burst and self._state == _ARMED:
+                self.trip("link_lost", f"{len(self._bad_times)} bad rFLEX frames within "
+                          f"{self.th.bad_packet_window_s:g} s", t_detect=t)
+
+    def on_link_lost(self, exc: BaseException | str, t: float) -> None:
+        with self._lock:
+            self._link_dead = True
+            self.trip("link_lost", f"link lost: {exc}", t_detect=t)
+
+    # -- checks -------------------------------------------------------------------------
+    def _check_sonar(self, idx: list[int], t: float) -> None:
+        if self._state != _ARMED:
+            return
+        s = self.sensors
+        lim = self.th.abort_range_m
+        for i in idx:
+            if s.sonar_m[i] < lim and self._sonar_counts(i):
+                self.trip("sonar_abort", f"sonar {i + 1} reads {s.sonar_m[i]:.3f} m < {lim:g} m", t_detect=t)
+                return
+
+    def _sonar_counts(self, i: int) -> bool:
+        """In reposition mode only front-half sonars abort, and only while translating."""
+        if self._mode == "case":
+            return True
+        if not self._translating:
+            return False
+        return abs(self.bearings[i]) <= 90 * DEG
+
+    def _check_bump(self, t: float) -> None:
+        if self._state != _ARMED:
+            return
+        pressed = self.sensors.pressed()
+        if self._mode != "case":
+            pressed = pressed - self._tolerated_bumpers
+        if pressed:
+            self.trip("bump", "bumper " + ",".join(f"0x{a:02X}" for a in sorted(pressed)) + " pressed",
+                      t_detect=t)
+
+    def _check_frozen(self, t: float) -> None:
+        s = self.sensors
+        key = tuple(s.sonar_raw.tolist())
+        ref = self._frozen_ref
+        if ref is None or ref[0] != key:
+            self._frozen_ref = (key, t, s.odo_dist_m, s.odo_turn_rad)
+            return
+        if self._state != _ARMED:
+            return
+        if t - ref[1] >= self.th.frozen_sonar_s:
+            moved = abs(s.odo_dist_m - ref[2]) >= self.th.frozen_motion_m
+            turned = abs(s.odo_turn_rad - ref[3]) >= self.th.frozen_turn_rad
+            if moved or turned:
+                self.trip("watchdog", f"sonar frozen: all 24 ranges unchanged for {t - ref[1]:.2f} s "
+                          "while the robot moved", t_detect=t)
+
+    def stale(self, t: float) -> tuple[str, float] | None:
+        """The first stale stream as (detail, time it became stale), or None."""
+        s = self.sensors
+        th = self.th
+        if self._link_dead:
+            return "link is down", t
+        if t - s.last_rx_t > th.link_silence_s:
+            return f"no valid rFLEX packet for {t - s.last_rx_t:.3f} s", s.last_rx_t + th.link_silence_s
+        age = t - s.sonar_t
+        if (age > th.sonar_stale_s).any():
+            i = int(np.argmax(age))
+            return (f"sonar {i + 1} stale ({age[i]:.3f} s > {th.sonar_stale_s:g} s)",
+                    float(s.sonar_t[i] + th.sonar_stale_s))
+        oage = t - s.odo_t
+        if (oage > th.odometry_stale_s).any():
+            a = int(np.argmax(oage))
+            return (f"odometry axis {a} stale ({oage[a]:.3f} s > {th.odometry_stale_s:g} s)",
+                    float(s.odo_t[a] + th.odometry_stale_s))
+        if t - s.bump_t > th.bumper_stale_s:
+            return f"bumper reports stale ({t - s.bump_t:.3f} s > {th.bumper_stale_s:g} s)", s.bump_t + th.bumper_stale_s
+        return None
+
+    def check(self, t: float) -> None:
+        """The time-based conditions (called by the watchdog thread every tick)."""
+        with self._lock:
+            if self._pending_operator is not None:
+                why, self._pending_operator = self._pending_operator, None
+                self.trip("operator", why, t_detect=t)
+            if self._state == _ARMED:
+                st = self.stale(t)
+                if st is not None:
+                    self.trip("link_lost" if ("link" in st[0] or "packet" in st[0]) else "watchdog",
+                              st[0], t_detect=st[1])
+                elif self._control_start is not None and \
+                        t - self._control_start > self.th.overrun_factor * self.robot.control_period_s:
+                    self.trip("watchdog", f"controller overran its period "
+                              f"({t - self._control_start:.3f} s > {self.robot.control_period_s:g} s)",
+                              t_detect=self._control_start + self.th.overrun_factor * self.robot.control_period_s)
+                elif t - self._last_command_t > self.th.command_timeout_s:
+                    self.trip("watchdog", f"no controller command for {t - self._last_command_t:.3f} s",
+                              t_detect=self._last_command_t + self.th.command_timeout_s)
+            elif self._state == _TRIPPED and t - self._last_stop_t >= self.th.stop_repeat_s:
+                self._send_stop(brake=True)
+
+    # -- commands ------------------------------------------------------------------------
+    def _send(self, data: bytes) -> bool:
+        if self._link_dead:
+            return False
+        try:
+            self._write(data)
+            return True
+        except Exception as exc:  # noqa: BLE001 - any write failure is a lost link
+            self._link_dead = True
+            self._event("write_failed", repr(exc))
+            if self._state != _TRIPPED:
+                self.trip("link_lost", f"write failed: {exc}")
+            return False
+
+    def _send_stop(self, brake: bool) -> bool:
+        self._last_stop_t = self.clock.now()
+        ok = self._send(rflex.stop())
+        if brake:
+            ok = self._send(rflex.brake_set()) and ok
+        return ok
+
+    def trip(self, reason: str, detail: str, t_detect: float | None = None) -> Abort | None:
+        """Latch a stop: stop both axes and brake now.  Later trips while latched are recorded as events."""
+        if reason not in REASONS:
+            raise ValueError(f"unknown trip reason {reason!r}")
+        with self._lock:
+            t = self.clock.now()
+            if self._state == _TRIPPED:
+                self._event("trip_while_latched", f"{reason}: {detail}")
+                return None
+            was = self._state
+            self._state = _TRIPPED
+            self._control_start = None
+            ok = self._send_stop(brake=True)
+            t_sent = self.clock.now() if ok else math.nan
+            s = self.sensors
+            sonar = tuple(float(v) for v in s.sonar_m) if np.isfinite(s.sonar_m).all() else None
+            ab = Abort(reason, detail, t if t_detect is None else min(t_detect, t), t, t_sent, sonar)
+            if was == _ARMED:
+                self.aborts.append(ab)
+            self._event("trip" if was == _ARMED else "trip_unarmed", f"{reason}: {detail}")
+        if self.on_trip is not None and was == _ARMED:
+            self.on_trip(ab)
+        return ab
+
+    def disarm(self, why: str = "end of motion") -> None:
+        """A normal stop (end of case, end of reposition): stop + brake, not an abort."""
+        with self._lock:
+            if self._state == _ARMED:
+                self._state = _DISARMED
+                self._control_start = None
+                self._send_stop(brake=True)
+                self._event("disarm", why)
+
+    def arm(self, mode: str = "case") -> None:
+        """Allow motion again; raises :class:`SafetyStop` (and stays stopped) if it is not safe.
+
+        Case mode refuses when any sonar is already inside the abort distance or
+        a bumper is pressed ("motion does not start inside the abort distance").
+        """
+        if mode not in ("case", "reposition"):
+            raise ValueError(f"mode must be 'case' or 'reposition', got {mode!r}")
+        with self._lock:
+            t = self.clock.now()
+            s = self.sensors
+            if self._link_dead:
+                raise SafetyStop("cannot start motion: the link is down")
+            if not s.complete():
+                raise SafetyStop("cannot start motion: not every sensor stream has reported yet")
+            st = self.stale(t)
+            if st is not None:
+                raise SafetyStop(f"cannot start motion: {st[0]}")
+            if mode == "case":
+                m = float(np.min(s.sonar_m))
+                if m < self.th.abort_range_m:
+                    i = int(np.argmin(s.sonar_m))
+                    raise SafetyStop(f"cannot start motion: sonar {i + 1} reads {m:.3f} m, "
+                                     f"inside the {self.th.abort_range_m:g} m abort distance")
+                if s.bump:
+                    raise SafetyStop("cannot start motion: a bumper is pressed")
+            self._mode = mode
+            self._translating = False
+            self._tolerated_bumpers = s.pressed() if mode == "reposition" else frozenset()
+            if not self._send(rflex.brake_release()):
+                raise SafetyStop("cannot start motion: the link is down")
+            self._state = _ARMED
+            self._last_command_t = t
+            self._control_start = None
+            self._event("arm", mode)
+
+    def begin_period(self) -> int:
+        """The controller starts computing a period; returns the token its command must carry."""
+        with self._lock:
+            self._token += 1
+            self._control_start = self.clock.now()
+            return self._token
+
+    def command(self, turn_rps: float, speed_mps: float, token: int) -> tuple[bool, float, float, bool]:
+        """Send one period's motion command if and only if it is safe.
+
+        Returns ``(sent, turn, speed, clamped)``.  Refused (``sent`` False)
+        when not armed, when ``token`` is not the current period's, or when
+        any stream is stale right now.  Out-of-limit values are clamped, counted and logged.
+        """
+        with self._lock:
+            t = self.clock.now()
+            if self._state != _ARMED or token != self._token or self._control_start is None:
+                self.rejected += 1
+                return False, turn_rps, speed_mps, False
+            self._control_start = None
+            st = self.stale(t)
+            if st is not None:
+                self.trip("link_lost" if ("link" in st[0] or "packet" in st[0]) else "watchdog",
+                          st[0], t_detect=st[1])
+                return False, turn_rps, speed_mps, False
+            turn, speed, clamped = self.clamp(turn_rps, speed_mps)
+            if clamped:
+                self.clamped += 1
+                self._event("clamp", f"turn {turn_rps!r} -> {turn:.4f}, speed {speed_mps!r} -> {speed:.4f}")
+            if self._mode == "reposition":
+                self._translating = speed > 0
+                if speed > 0:
+                    front = np.abs(self.bearings) <= 90 * DEG
+                    m = float(np.min(self.sensors.sonar_m[front]))
+                    if m < self.th.reposition_clear_m:
+                        self.trip("sonar_abort", f"reposition: front sonar reads {m:.3f} m", t_detect=t)
+                        return False, turn, speed, clamped
+            if not self._send(rflex.velocity(speed, turn)):
+                return False, turn, speed, clamped
+            self._last_command_t = t
+            return True, turn, speed, clamped
+
+    def clamp(self, turn_rps: float, speed_mps: float) -> tuple[float, float, bool]:
+        t, v = float(turn_rps), float(speed_mps)
+        if not math.isfinite(t):
+            t = 0.0
+        if not math.isfinite(v):
+            v = 0.0
+        ct = min(max(t, -self.th.max_turn_rps), self.th.max_turn_rps)
+        cv = min(max(v, 0.0), self.th.max_speed_mps)
+        return ct, cv, (ct != turn_rps or cv != speed_mps)
+
+    def snapshot(self) -> Snapshot:
+        with self._lock:
+            s = self.sensors
+            odo = s.pose.copy() if np.isfinite(s.odo_t).all() else np.full(3, np.nan)
+            return Snapshot(self.clock.now(), s.sonar_m.copy(), s.no_echo.copy(), s.bump, odo, s.complete())
+
+    def emergency_stop(self, why: str = "exit") -> None:
+        """Stop + brake whatever the state (used by close, atexit and finally blocks)."""
+        with self._lock:
+            if self._state == _ARMED:
+                self.trip("operator", why)
+            else:
+                self._send_stop(brake=True)

@@ -1,0 +1,137 @@
+"""The transport: an rFLEX byte stream over any pyserial URL, with a reader thread.
+
+``Link(url)`` opens the port with :func:`serial.serial_for_url` (a device
+path such as ``/dev/ttyUSB0``, a pty slave, ``socket://127.0.0.1:PORT``,
+``spy://...?file=...`` for tracing a first hardware session), at 115200 8N1,
+no flow control, exclusive access (POSIX ``flock``), a read timeout and a
+write timeout (research 1.1, 3.1, 4.6).
+
+The read and write timeouts are wall-clock I/O bounds and are not scaled by
+the clock's time scale.  Note that pyserial 3.5's POSIX ``write`` raises
+``Write timeout`` when the deadline has passed even after ``os.write`` wrote
+everything (serialposix.py ``write``), so a process starved for longer than
+``write_timeout_s`` reads as a lost link: a safe false alarm.
+
+The reader thread feeds the bytes through :class:`rflex.Framer` and hands each
+packet with its receive time to ``on_packet``; a growth of the framer's error
+count goes to ``on_bad``; any I/O error (a disconnect, EOF on a socket, EIO on
+a pty) ends the thread and calls ``on_lost`` once.  As in pyserial's
+``ReaderThread``, the port I/O and the user callbacks have separate ``try``
+blocks, so a failing callback cannot look like a lost link and vice versa.
+
+Raises: :class:`gprobot.errors.UsageError` when the port cannot be opened
+(a wrong URL, no such device, busy); :class:`LinkError` when writing fails.
+"""
+from __future__ import annotations
+
+import threading
+from typing import Callable
+
+import serial
+
+from ..errors import UsageError
+from . import rflex
+from .guards import Clock
+
+BAUD = 115200      # research 1.1
+
+
+class LinkError(IOError):
+    """Writing to the link failed (timeout, disconnect, closed)."""
+
+
+class Link:
+    def __init__(self, url: str, clock: Clock, on_packet: Callable[[rflex.Packet, float], None],
+                 on_bad: Callable[[int, float, str], None], on_lost: Callable[[BaseException, float], None],
+                 read_timeout_s: float = 0.02, write_timeout_s: float = 0.05, exclusive: bool = True):
+        self.url = url
+        self.clock = clock
+        self.framer = rflex.Framer()
+        self._on_packet, self._on_bad, self._on_lost = on_packet, on_bad, on_lost
+        self._wlock = threading.Lock()
+        self._closing = threading.Event()
+        self._lost = False
+        self.bytes_in = 0
+        self.bytes_out = 0
+        self.callback_errors = 0
+        try:
+            ser = serial.serial_for_url(url, do_not_open=True, baudrate=BAUD, bytesize=serial.EIGHTBITS,
+                                        parity=serial.PARITY_NONE, stopbits=serial.STOPBITS_ONE,
+                                        xonxoff=False, rtscts=False, dsrdtr=False,
+                                        timeout=read_timeout_s, write_timeout=write_timeout_s)
+            if exclusive and hasattr(ser, "fd"):       # POSIX device or pty: flock it
+                ser.exclusive = True
+            ser.open()
+        except ValueError as exc:
+            raise UsageError(f"bad port {url!r}: {exc}") from None
+        except serial.SerialException as exc:
+            msg = str(exc)
+            if "exclusively lock" in msg:
+                raise UsageError(f"port {url} is busy (another process holds it)") from None
+            raise UsageError(f"cannot open port {url}: {msg}") from None
+        self.serial = ser
+        self._thread = threading.Thread(target=self._read_loop, name="b21-link-reader", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    @property
+    def lost(self) -> bool:
+        return self._lost
+
+    def _read_loop(self) -> None:
+        ser = self.serial
+        err: BaseException | None = None
+        while not self._closing.is_set():
+            try:
+                data = ser.read(ser.in_waiting or 1)
+            except Exception as exc:  # noqa: BLE001 - any port error ends the link
+                err = exc
+                break
+            if not data:
+                continue
+            t = self.clock.now()
+            self.bytes_in += len(data)
+            before = self.framer.errors
+            pkts = self.framer.feed(data)
+            try:
+                bad = self.framer.errors - before
+                if bad:
+                    self._on_bad(bad, t, "framing/checksum")
+                for p in pkts:
+                    self._on_packet(p, t)
+            except Exception:  # noqa: BLE001 - a callback bug must not kill the reader
+                self.callback_errors += 1
+        if err is not None and not self._closing.is_set():
+            self._lost = True
+            self._on_lost(err, self.clock.now())
+
+    def write(self, data: bytes) -> None:
+        if self._lost:
+            raise LinkError("link is lost")
+        with self._wlock:
+            try:
+                n = self.serial.write(data)
+                self.bytes_out += len(data)
+            except Exception as exc:  # noqa: BLE001
+                self._lost = True
+                raise LinkError(f"write to {self.url} failed: {exc}") from exc
+        if n is not None and n != len(data):
+            self._lost = True
+            raise LinkError(f"short write to {self.url}: {n} of {len(data)} bytes")
+
+    def close(self) -> None:
+        """Stop the reader, then close the port; safe to call twice."""
+        if self._closing.is_set():
+            return
+        self._closing.set()
+        try:
+            self.serial.cancel_read()
+        except Exception:  # noqa: BLE001 - not every URL handler supports it
+            pass
+        if self._thread.is_alive() and self._thread is not threading.current_thread():
+            self._thread.join(timeout=1.0)
+        try:
+            self.serial.close()
+        except Exception:  # noqa: BLE001
+            pass
