@@ -16,6 +16,7 @@ The figures are medians of ``--repeats`` runs; numba runs single-threaded.
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import statistics
 import subprocess
@@ -146,6 +147,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     numba.set_num_threads(1)
+    load0 = os.getloadavg()[0]
     pop = evolve.ramped_half_and_half(evolve.make_rng(args.seed), args.trees, 2, 6)
     rng = np.random.default_rng(args.seed + 1)
     sonars = rng.uniform(0.3, 5.267, (args.sonars, 24))
@@ -164,7 +166,8 @@ def main(argv=None) -> int:
     rate = nodes / t_med
     steps = len(pop) * len(sonars)
     print(f"machine: {machine()}; numba {numba.__version__}, numpy {np.__version__}, "
-          f"python {platform.python_version()}; numba threads: {numba.get_num_threads()}")
+          f"python {platform.python_version()}; numba threads: {numba.get_num_threads()}; "
+          f"load average before/after: {load0:.2f} / {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
     print(f"population: {len(pop)} trees (ramped half-and-half 2..6), mean size {pop.sizes().mean():.1f} nodes, "
           f"max {pop.sizes().max()}; mean nodes evaluated per step {nodes / steps:.1f}")
     print()

@@ -12,7 +12,7 @@ from gprobot import checkpoint as ckpt
 from gprobot import evolve
 from gprobot.config import GPConfig
 from gprobot.errors import UsageError
-from tests.synthetic_fitness import synthetic_fitness
+from synthetic_fitness import synthetic_fitness
 
 CFG = GPConfig(population=20, generations=6, tournament_size=4, init_max_depth=4)
 SEED = 21

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from gprobot import evolve, tree
 from gprobot.config import GPConfig
-from tests.synthetic_fitness import synthetic_fitness
+from synthetic_fitness import synthetic_fitness
 
 
 def clone(rng):

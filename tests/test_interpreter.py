@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from gprobot import evolve, tree
 from gprobot.interpreter import EDG_M, MSD_M, Controller, Program, execute
-from tests.reference_interpreter import GROUPS, Reference
+from reference_interpreter import GROUPS, Reference
 
 W = 0.6981317007977318          # 40 deg/s in rad/s
 FAR = 3.0
