@@ -1,0 +1,133 @@
+"""How far: the gap before and after the chosen effects, at every level, on held-out runs.
+
+Levels (item 3 of the issue): sonar residual, motion residual, odometry
+residual, survival-time and fitness gap, path distance, and the rank
+correlation of the runs between simulator and logs.  :func:`transfer` is the
+proof that matters to a user: controllers evolved in the corrected simulator
+against those evolved in the nominal one, both tested in the (pseudo-)reality.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from ..sim import effects as fx_mod
+from . import replay
+
+
+def spearman(a, b) -> float | None:
+    """Spearman rank correlation (average ranks for ties); None when undefined."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if len(a) < 3:
+        return None
+
+    def rank(x):
+        order = np.argsort(x, kind="mergesort")
+        r = np.empty(len(x))
+        r[order] = np.arange(len(x))
+        for v in np.unique(x):
+            m = x == v
+            r[m] = r[m].mean()
+        return r
+    ra, rb = rank(a), rank(b)
+    if ra.std() == 0 or rb.std() == 0:
+        return None
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
+def _beh_summary(b: replay.Behaviour) -> dict:
+    return {"survival_gap_s": float(np.abs(b.sim_survival_s - b.log_survival_s).mean()),
+            "fitness_gap": float(np.abs(b.sim_raw - b.log_raw).mean()),
+            "path_distance_m": float(b.path_distance_m.mean()),
+            "rank_correlation": spearman(b.sim_survival_s, b.log_survival_s),
+            "paths_part_s": [None if not np.isfinite(v) else float(v) for v in b.part_time_s],
+            "paths_part_xy": [None if not np.isfinite(p[0]) else [float(p[0]), float(p[1])] for p in b.part_place],
+            "sim_survival_s": b.sim_survival_s.tolist(), "log_survival_s": b.log_survival_s.tolist()}
+
+
+def _reduction(before, after):
+    if before is None or after is None or not np.isfinite(before) or before <= 1e-12:
+        return None
+    return float(1.0 - after / before)
+
+
+def closure(ls: replay.LogSet, held: Sequence[int], effects: Sequence[fx_mod.Effect], rows: np.ndarray,
+            fitness: str = "sqrt", seed: int = 0) -> tuple[dict, dict]:
+    """Before (nominal) and after (``effects`` added) on the held-out logs."""
+    fx0, fx1 = fx_mod.pack(()), fx_mod.pack(effects)
+    hset = set(held)
+    hrows = rows[np.isin(ls.log_of[rows], list(hset))]
+    L = ls.sonar[hrows]
+    maxr = ls.robot.sonar_limit_m
+    levels = {}
+
+    def sonar_stats(S):
+        both = (L >= maxr - 1e-6) & (S >= maxr - 1e-6)
+        r = np.where(both, 0.0, L - S)
+        return float(np.abs(r).mean()), float((np.abs(r) > 0.05).mean())
+    S0 = replay.predict_sonar(ls, fx0, hrows)
+    S1 = replay.predict_sonar(ls, fx1, hrows) if effects else S0
+    (m0, o0), (m1, o1) = sonar_stats(S0), sonar_stats(S1)
+    levels["sonar_mean_abs_m"] = (m0, m1)
+    levels["sonar_share_off_5cm"] = (o0, o1)
+    mask = np.isin(ls.log_of, list(hset))
+    r0 = replay.motion_residual(ls, fx0)
+    r1 = replay.motion_residual(ls, fx1) if effects else r0
+    for c, name in enumerate(("along_m", "lateral_m", "heading_rad")):
+        levels[f"motion_rms_{name}"] = (_rms(r0[mask, c]), _rms(r1[mask, c]))
+    if ls.tracker is not None:
+        o0r = replay.odometry_residual(ls)
+        o1r = replay.odometry_residual(ls, fx1[fx_mod.ODO_DIST], fx1[fx_mod.ODO_HEAD])
+        levels["odometry_rms_along_m"] = (_rms(o0r[mask, 0]), _rms(o1r[mask, 0]))
+        levels["odometry_rms_heading_rad"] = (_rms(o0r[mask, 1]), _rms(o1r[mask, 1]))
+    b0 = replay.behaviour(ls, fx0, held, seed=seed, fitness=fitness)
+    b1 = replay.behaviour(ls, fx1, held, seed=seed, fitness=fitness) if effects else b0
+    s0, s1 = _beh_summary(b0), _beh_summary(b1)
+    for k in ("survival_gap_s", "fitness_gap", "path_distance_m"):
+        levels[k] = (s0[k], s1[k])
+    levels["rank_correlation"] = (s0["rank_correlation"], s1["rank_correlation"])
+    doc = {"heldout_logs": [ls.names[j] for j in held], "effects": fx_mod.format_spec(effects),
+           "levels": {k: {"before": v[0], "after": v[1],
+                          "reduction": None if k == "rank_correlation" else _reduction(*v)}
+                      for k, v in levels.items()},
+           "behaviour": {"before": s0, "after": s1}}
+    return doc, {"beh_before": b0, "beh_after": b1, "sonar_after": S1, "motion_after": r1, "heldout_rows": hrows}
+
+
+def _rms(x) -> float:
+    x = x[np.isfinite(x)]
+    return float(np.sqrt((x ** 2).mean())) if len(x) else 0.0
+
+
+def transfer(world, reality: Sequence[fx_mod.Effect], corrected: Sequence[fx_mod.Effect], seeds: Sequence[int],
+             population: int = 40, generations: int = 8, cases: int = 3, test_runs: int = 10,
+             time_limit_s: float = 300.0) -> dict:
+    """Evolve in the nominal and in the corrected simulator; test the best of each in ``reality``.
+
+    Returns, per simulator, the survivals (s) of each best controller over
+    ``test_runs`` start poses in the reality and how many survived the full time
+    (the paper's "8 of 10").
+    """
+    from ..config import GPConfig, RobotConfig
+    from ..evolve import run
+    from ..sim.simulator import Simulator
+    from ..tree import Population
+    from .recorder import start_poses
+    robot = RobotConfig(time_limit_s=time_limit_s)
+    tests = start_poses(world, test_runs, 12345, robot.radius_m)
+    test_sim = Simulator(world, cases=tests, robot=robot, effects=tuple(reality), seed=777)
+    out = {}
+    for label, fxs in (("nominal", ()), ("corrected", tuple(corrected))):
+        runs = []
+        for s in seeds:
+            sim = Simulator(world, cases=cases, robot=robot, effects=fxs, seed=int(s))
+            res = run(GPConfig(population=population, generations=generations), sim, seed=int(s))
+            tr = test_sim.evaluate_cases(Population.from_sexprs([res.best_program]))
+            surv = tr.survival_s[0]
+            runs.append({"seed": int(s), "best": res.best_program, "test_survival_s": surv.round(1).tolist(),
+                         "survived": int((surv >= time_limit_s - 1e-9).sum())})
+        out[label] = {"runs": runs, "mean_survived": float(np.mean([r["survived"] for r in runs])),
+                      "mean_survival_s": float(np.mean([np.mean(r["test_survival_s"]) for r in runs]))}
+    out["test_runs"] = test_runs
+    return out

@@ -1,0 +1,272 @@
+"""The diagnosis behind ``gprobot diagnose``: where, which, how far.
+
+:func:`diagnose` reads only the run logs, the environment file and the
+controllers named in the logs' headers; it never imports
+:mod:`gprobot.gap.truth`.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from ..errors import UsageError
+from ..sim import effects as fx_mod
+from . import closure, fit, replay
+
+MAX_FIT_ROWS = 12000   # steps replayed per sensing candidate evaluation (subsampled evenly)
+
+
+@dataclass
+class Diagnosis:
+    """Everything the report needs: the JSON document plus arrays for figures."""
+
+    doc: dict
+    ls: replay.LogSet
+    train: list
+    held: list
+    effects: tuple
+    nominal_sonar: np.ndarray | None = None
+    corrected_sonar: np.ndarray | None = None
+    geometry: tuple | None = None
+    beh_before: replay.Behaviour | None = None
+    beh_after: replay.Behaviour | None = None
+    motion_before: np.ndarray | None = None
+    motion_after: np.ndarray | None = None
+    extra: dict = field(default_factory=dict)
+
+
+def split_runs(ls: replay.LogSet) -> tuple[list, list, str]:
+    """Training and held-out logs: by controller when there are several, else by start pose."""
+    for by, key in (("controller", lambda lg: lg.controller),
+                    ("start pose", lambda lg: tuple(np.round(lg.start_pose, 3)))):
+        groups = sorted({key(lg) for lg in ls.logs}, key=str)
+        if len(groups) >= 2:
+            held_groups = set(groups[2::3]) if len(groups) >= 3 else {groups[-1]}
+            held = [j for j, lg in enumerate(ls.logs) if key(lg) in held_groups]
+            train = [j for j in range(ls.n_logs) if j not in held]
+            return train, held, by
+    raise UsageError(f"{ls.n_logs} usable log(s) with one controller and one start pose: the held-out "
+                     "split needs at least 2 logs that differ in controller or start pose",
+                     hint="record more runs (another start pose or another controller)")
+
+
+def _fit_rows(ls: replay.LogSet, max_rows: int) -> np.ndarray:
+    n = len(ls.steps)
+    stride = max(1, int(math.ceil(n / max_rows)))
+    return np.arange(0, n, stride)
+
+
+def _per_log_floor(items: np.ndarray, sig_raw: np.ndarray, sig: np.ndarray) -> np.ndarray:
+    """Expected excess of a correct Gaussian model whose spread was floored above the data's."""
+    return items * 0.5 * float(np.mean((sig_raw / sig) ** 2) - 1.0)
+
+
+def _motion_sigma(res: np.ndarray, part: str) -> tuple[np.ndarray, np.ndarray]:
+    raw = np.array([fit.robust_sigma(res[:, c]) for c in range(res.shape[1])])
+    return raw, np.maximum(raw, fit.MIN_SIGMA[part])
+
+
+def _gaussian_part(ls, data_cls, res0, part, train, held, names, rng, bar):
+    """Fit a Gaussian-residual part (motion or odometry) in up to two passes of its noise spread."""
+    raw, sig = _motion_sigma(res0, part)
+    for _ in range(2):
+        data = data_cls(ls, sig)
+        ev0 = data.evaluate(())
+        floor = _per_log_floor(ev0[3], np.minimum(raw, sig), sig)
+        pg = fit.detect(fit.PartGap(part, ev0, floor, list(train), list(held)))
+        if not pg.has_gap:
+            return pg, data
+        pg = fit.explain_part(pg, data, names, rng=rng, progress=bar)
+        # the data's own spread is best seen through the best-fitting model
+        best = pg.explanation.effects if pg.explanation is not None else ()
+        raw2, sig2 = _motion_sigma(data.residual(best), part)
+        if np.all(sig2 >= 0.8 * sig):
+            return pg, data
+        raw, sig = raw2, sig2
+    return pg, data
+
+
+def diagnose(paths: Sequence[str | Path], env: str | None = None, fitness: str = "sqrt", seed: int = 0,
+             progress: bool = False, max_fit_rows: int = MAX_FIT_ROWS) -> Diagnosis:
+    t0 = time.perf_counter()
+    ls = replay.load_logs(paths, env)
+    train, held, split_by = split_runs(ls)
+    rng = np.random.default_rng(seed)
+    bar = _Bar(progress, len(fit.CANDIDATES) + 6)
+    fx0 = fx_mod.pack(())
+
+    # decision: THE interpreter on the logged sonar
+    dres = replay.decision_residual(ls)
+    bar(1)
+
+    # actuation and timing
+    mres0 = replay.motion_residual(ls, fx0)
+    motion_names = [n for n, c in fit.CANDIDATES.items() if c.part == "motion"]
+    mpg, mdata = _gaussian_part(ls, fit.MotionData, mres0, "motion", train, held, motion_names, rng, bar)
+    bar(1)
+
+    # odometry against the tracker
+    opg = None
+    if ls.tracker is not None:
+        ores0 = replay.odometry_residual(ls)
+        opg, odata = _gaussian_part(ls, fit.OdometryData, ores0, "odometry", train, held, ["odometry"], rng, bar)
+
+    # sensing, with a noise floor from the pose noise
+    rows = _fit_rows(ls, max_fit_rows)
+    sig_xy = float(np.mean(mdata.sig[:2])) / math.sqrt(2.0)
+    sig_th = float(mdata.sig[2]) / math.sqrt(2.0)
+    if ls.pose_source == "odometry":
+        sig_xy = sig_th = 0.0
+    S_nom = replay.predict_sonar(ls, fx0, rows)
+    pert = ls.poses[rows] + rng.normal(size=(len(rows), 3)) * np.array([sig_xy, sig_xy, sig_th])
+    S_pert = _predict_at(ls, fx0, rows, pert)
+    maxr = ls.robot.sonar_limit_m
+    both = (S_nom >= maxr - 1e-6) & (S_pert >= maxr - 1e-6)
+    floor = fit.FloorDensity((S_nom - S_pert)[~both], maxr, fit.MIN_SIGMA["sensing"])
+    sdata = fit.SensingData(ls, rows, floor)
+    ev0 = sdata.evaluate(())
+    spg = fit.detect(fit.PartGap("sensing", ev0, np.zeros(ls.n_logs), list(train), list(held)))
+    bar(1)
+    if spg.has_gap:
+        sensing_names = [n for n, c in fit.CANDIDATES.items() if c.part == "sensing"]
+        spg = fit.explain_part(spg, sdata, sensing_names, rng=rng, progress=bar)
+    parts = [p for p in (spg, mpg, opg) if p is not None]
+
+    # verdict
+    gapped = [p for p in parts if p.has_gap]
+    effects, named, tied, experiments = [], [], [], []
+    for p in gapped:
+        if p.explanation is not None and p.status != "unexplained":
+            effects.extend(p.explanation.effects)
+            for e in p.explanation.effects:
+                named.append({"name": e.name, "part": p.part, "values": p.explanation.values[e.name],
+                              "uncertainty": p.explanation.uncertainty[e.name]})
+        for t in p.tied:
+            tied.append(t.names[0])
+            experiments.append(fit.separation(p.explanation.names[0], t.names[0]))
+    statuses = {p.status for p in gapped}
+    if not gapped:
+        verdict = "none"
+    elif "unexplained" in statuses:
+        verdict = "unexplained"
+    elif "ambiguous" in statuses:
+        verdict = "ambiguous"
+    else:
+        verdict = "identified"
+    if ls.tracker is None and verdict == "identified":
+        confound = {"turn_gain": "odometry", "speed": "odometry"}
+        for e in list(effects):
+            if e.name in confound:
+                verdict = "ambiguous"
+                tied.append(confound[e.name])
+                experiments.append(fit.separation(e.name, confound[e.name]))
+    after_effects = tuple(effects) if verdict != "unexplained" else tuple(
+        e for p in gapped if p.explanation is not None for e in p.explanation.effects)
+    bar(1)
+
+    # how far: every level, before and after, on the held-out runs
+    clo, extra = closure.closure(ls, held, after_effects, rows, fitness=fitness, seed=seed)
+    bar(1)
+
+    # where: the nominal breakdowns over every step
+    S_all = replay.predict_sonar(ls, fx0)
+    rays = replay.kernel.ray_table(ls.bearings, ls.rp, fx0)
+    rng_m = np.empty_like(S_all)
+    inc = np.empty_like(S_all)
+    replay.axis_geometry(ls.world.arrays, ls.poses, rays, ls.rp, rng_m, inc)
+    where = {
+        "sensing": replay.sensing_breakdown(ls, S_all, geometry=(rng_m, inc)),
+        "decision": {"steps": int(len(dres)), "mismatches": int(np.count_nonzero(dres)),
+                     "mean_abs_rps": float(np.abs(dres).mean()),
+                     "note": "exactly zero unless the logged commands were not computed from the logged "
+                             "readings at the logged time"},
+        "actuation": {"rms_along_m": _rms(mres0[:, 0]), "rms_lateral_m": _rms(mres0[:, 1]),
+                      "rms_heading_rad": _rms(mres0[:, 2]), "lag_steps": replay.lag_steps(ls),
+                      "control_period_s": ls.robot.control_period_s},
+        "behaviour": clo["behaviour"]["before"],
+    }
+    if ls.tracker is not None:
+        ores = replay.odometry_residual(ls)
+        drift = [float(np.hypot(*(ls.odometry[b - 1, :2] - ls.tracker[b - 1, :2]))) for b in ls.starts[1:]]
+        where["odometry"] = {"rms_along_m": _rms(ores[:, 0]), "rms_heading_rad": _rms(ores[:, 1]),
+                             "end_drift_m_mean": float(np.mean(drift))}
+    pose_cost = _pose_source_cost(ls, rows, S_nom)
+    doc = {
+        "verdict": verdict,
+        "effects": named,
+        "ambiguous_with": sorted(set(tied)),
+        "separating_experiment": experiments,
+        "spec": fx_mod.format_spec(after_effects),
+        "parts": {p.part: p.to_json() for p in parts},
+        "where": where,
+        "closure": clo,
+        "logs": {"n": ls.n_logs, "steps": int(len(ls.steps)), "names": ls.names,
+                 "train": [ls.names[j] for j in train], "heldout": [ls.names[j] for j in held],
+                 "split_by": split_by, "skipped": ls.skipped,
+                 "truncated": [lg.path.name for lg in ls.logs if not lg.complete]},
+        "environment": {"name": ls.world.name, "sha256": ls.world.sha256},
+        "pose_source": ls.pose_source,
+        "pose_source_cost": pose_cost,
+        "noise_floor": {"sensing_floor_tail_share": floor.tail_mass, "motion_sigma": mdata.sig.tolist(),
+                        "tracker_sigma_est": [sig_xy, sig_th]},
+        "warnings": list(ls.warnings),
+        "elapsed_s": round(time.perf_counter() - t0, 2),
+    }
+    bar.close()
+    d = Diagnosis(doc, ls, train, held, after_effects, S_all, extra.get("sonar_after"), (rng_m, inc),
+                  extra.get("beh_before"), extra.get("beh_after"), mres0, extra.get("motion_after"), extra)
+    return d
+
+
+def _predict_at(ls, fx, rows, poses):
+    f = fx.copy()
+    rays = replay.kernel.ray_table(ls.bearings, ls.rp, f)
+    out = np.empty((len(rows), len(ls.bearings)))
+    replay.sense_at_poses(ls.world.arrays, np.ascontiguousarray(poses), np.ascontiguousarray(ls.steps[rows]),
+                          rays, ls.rp, f, out)
+    return out
+
+
+def _pose_source_cost(ls, rows, S_nom) -> dict:
+    if ls.tracker is None:
+        return {"source": "odometry",
+                "note": "no tracker: poses come from odometry, so odometry drift cannot be told apart from "
+                        "turn-rate gain or speed scale, and sensing residuals include the drift of the pose"}
+    S_odo = _predict_at(ls, fx_mod.pack(()), rows, ls.odometry[rows])
+    L = ls.sonar[rows]
+    maxr = ls.robot.sonar_limit_m
+
+    def mae(S):
+        both = (L >= maxr - 1e-6) & (S >= maxr - 1e-6)
+        return float(np.abs(np.where(both, 0.0, L - S)).mean())
+    return {"source": "tracker", "sensing_mean_abs_m_at_tracker": mae(S_nom),
+            "sensing_mean_abs_m_at_odometry": mae(S_odo),
+            "note": "what using odometry instead of the tracker would add to the sonar residual"}
+
+
+def _rms(x) -> float:
+    x = x[np.isfinite(x)]
+    return float(np.sqrt((x ** 2).mean())) if len(x) else 0.0
+
+
+class _Bar:
+    def __init__(self, on: bool, total: int):
+        self._b = None
+        if on:
+            import sys
+
+            from tqdm import tqdm
+            self._b = tqdm(total=total, desc="diagnose", file=sys.stderr, leave=False)
+
+    def __call__(self, n=1):
+        if self._b is not None:
+            self._b.update(n)
+
+    def close(self):
+        if self._b is not None:
+            self._b.close()

@@ -1,0 +1,546 @@
+"""Where: replay run logs against the simulator, one part of the loop at a time.
+
+Each part is compared with the log while the other parts are *given* by the
+log (reset-to-real-state replay, as DROPO does, so errors do not compound):
+
+* **sensing** - the simulator's sonar at the logged pose against the logged
+  sonar (per sonar, per range, per incidence angle, per place, over time);
+* **decision** - THE interpreter on the logged sonar, with the logged
+  previous command in force, against the logged command (exactly zero unless
+  timing differs: the log's sonar is what the controller saw);
+* **actuation and timing** - the pose one period later predicted from the
+  logged pose under the logged commands, against the logged pose (along-track,
+  lateral, heading), and the lag between command and response;
+* **odometry** - with a tracker, the odometry increments against the
+  tracker's;
+* **behaviour** - the same controller from the same start pose, closed loop in
+  the simulator, against the log: survival, fitness, path distance, where and
+  when the paths part.
+
+The per-step work runs in the small compiled kernels below, which call the
+simulator's own ``kernel.sense`` / ``kernel.actuate`` / ``kernel.move`` /
+``kernel.run_case``; nothing here loops over steps in Python.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numba
+import numpy as np
+from numba import prange
+
+from .. import runlog, tree
+from ..config import RobotConfig, SonarConfig, sonar_bearings_rad
+from ..errors import UsageError
+from ..interpreter import Program
+from ..interpreter import execute as interpreter_execute  # THE interpreter
+from ..sim import effects as fx_mod
+from ..sim import kernel
+from ..sim.fitness import case_raw_fitness, fitness_code
+from ..sim.raycast import cast_ray, incidence_rad
+from ..sim.simulator import robot_params
+from ..sim.world import World, load_world
+
+#: a reading and a prediction both at the maximum are a perfect match
+_MAX_EPS = 1e-6
+
+
+# --- compiled replay kernels ------------------------------------------------
+@numba.njit(cache=True, parallel=True)
+def sense_at_poses(world, poses, steps, rays, rp, fx, out):
+    """The sensing pipeline at every given pose (no state between rows: ring
+    timing must be off in ``fx``; apply it with :func:`ring_gather`)."""
+    n = poses.shape[0]
+    m = rays.shape[0]
+    for k in prange(n):
+        readings = np.empty(m)
+        scratch = np.empty(m)
+        kernel.sense(world, poses[k, 0], poses[k, 1], poses[k, 2], rays, rp, fx, 0, 0, steps[k],
+                     readings, scratch)
+        for i in range(m):
+            out[k, i] = readings[i]
+
+
+@numba.njit(cache=True)
+def ring_fire_index(steps, starts, period, dt, m, out):
+    """Row of the last firing of each sonar at or before each row (kernel.sense's rule).
+
+    ``starts[j]`` .. ``starts[j+1]`` are the rows of log j, in step order.
+    """
+    for j in range(starts.shape[0] - 1):
+        for k in range(starts[j], starts[j + 1]):
+            s = steps[k]
+            t = s * dt
+            for i in range(m):
+                fires = True
+                if period > dt and s > 0 and k > starts[j]:
+                    phase = i * period / m
+                    fires = math.floor((t - phase) / period) != math.floor((t - dt - phase) / period)
+                out[k, i] = k if fires else out[k - 1, i]
+
+
+@numba.njit(cache=True)
+def gather(base, idx, out):
+    for k in range(idx.shape[0]):
+        for i in range(idx.shape[1]):
+            out[k, i] = base[idx[k, i], i]
+
+
+@numba.njit(cache=True, parallel=True)
+def axis_geometry(world, poses, rays, rp, range_out, inc_out):
+    """Range (from the transducer) and incidence angle of each sonar's axis ray."""
+    n = poses.shape[0]
+    m = rays.shape[0]
+    na = rays.shape[1] - 1
+    radius = rp[kernel.RP_RADIUS]
+    max_tr = rp[kernel.RP_MAX_TR]
+    for k in prange(n):
+        c = math.cos(poses[k, 2])
+        s = math.sin(poses[k, 2])
+        for i in range(m):
+            ax = rays[i, na, 0]
+            ay = rays[i, na, 1]
+            dx = c * ax - s * ay
+            dy = s * ax + c * ay
+            t, seg = cast_ray(world, poses[k, 0] + radius * dx, poses[k, 1] + radius * dy, dx, dy, max_tr)
+            range_out[k, i] = t if seg >= 0 else max_tr
+            inc_out[k, i] = incidence_rad(world, seg, dx, dy) if seg >= 0 else np.nan
+
+
+@numba.njit(cache=True)
+def decide_logged(codes, spans, sonar, cmd_turn, turn_rate, out):
+    """The interpreter on each logged reading set, with the logged previous command in force."""
+    n = sonar.shape[0]
+    frames = np.empty(codes.shape[0] + 1, dtype=np.int64)
+    saved = np.empty(codes.shape[0] + 1)
+    prev = 0.0
+    for k in range(n):
+        turn, _ = interpreter_execute(codes, spans, 0, sonar[k], prev, turn_rate, frames, saved)
+        out[k] = turn
+        prev = cmd_turn[k]
+
+
+
+@numba.njit(cache=True)
+def actuate_logged(cmd, starts, rp, fx, out):
+    """The velocities (w, v) the base executes under the logged commands, per log."""
+    dt = rp[kernel.RP_DT]
+    q = kernel.latency_steps(fx, dt) + 1
+    for j in range(starts.shape[0] - 1):
+        queue = np.zeros((q, 2))
+        act = np.zeros(2)
+        act[1] = kernel.initial_velocity(rp, fx)
+        for k in range(starts[j], starts[j + 1]):
+            kernel.actuate(cmd[k, 0], cmd[k, 1], k - starts[j], rp, fx, queue, act)
+            out[k, 0] = act[0]
+            out[k, 1] = act[1]
+
+
+@numba.njit(cache=True)
+def motion_residuals(poses, wv, starts, dt, out):
+    """Logged pose k+1 minus pose k moved one period under (w, v)_k, in the robot frame
+    of pose k: along-track (m), lateral (m), heading (rad).  The last row of each log is NaN."""
+    p = np.empty(3)
+    for j in range(starts.shape[0] - 1):
+        for k in range(starts[j], starts[j + 1]):
+            if k == starts[j + 1] - 1:
+                out[k, 0] = np.nan
+                out[k, 1] = np.nan
+                out[k, 2] = np.nan
+                continue
+            p[0] = poses[k, 0]
+            p[1] = poses[k, 1]
+            p[2] = poses[k, 2]
+            kernel.move(p, wv[k, 0], wv[k, 1], dt)
+            ex = poses[k + 1, 0] - p[0]
+            ey = poses[k + 1, 1] - p[1]
+            c = math.cos(poses[k, 2])
+            s = math.sin(poses[k, 2])
+            out[k, 0] = c * ex + s * ey
+            out[k, 1] = -s * ex + c * ey
+            d = poses[k + 1, 2] - p[2]
+            out[k, 2] = math.atan2(math.sin(d), math.cos(d))
+
+
+@numba.njit(cache=True, parallel=True)
+def resimulate(codes, spans, offsets, prog, world, starts, rp, bearings, fx, seed, keys,
+               survival, rotation, reason, nsteps, path):
+    """Closed-loop re-runs: program ``prog[j]`` from ``starts[j]``; paths into ``path[j]``."""
+    m = starts.shape[0]
+    n_steps = int(rp[kernel.RP_STEPS])
+    nb = bearings.shape[0]
+    for j in prange(m):
+        rec_t = np.zeros(n_steps)
+        rec_pose = np.zeros((n_steps + 1, 3))
+        rec_odo = np.zeros((n_steps + 1, 3))
+        rec_sonar = np.zeros((n_steps, nb))
+        rec_cmd = np.zeros((n_steps, 2))
+        i = prog[j]
+        s, r, why, k = kernel.run_case(codes, spans, offsets[i], offsets[i + 1] - offsets[i], world,
+                                       starts[j], rp, bearings, fx, seed, keys[j],
+                                       rec_t, rec_pose, rec_odo, rec_sonar, rec_cmd)
+        survival[j] = s
+        rotation[j] = r
+        reason[j] = why
+        nsteps[j] = k
+        for t in range(k + 1):
+            path[j, t, 0] = rec_pose[t, 0]
+            path[j, t, 1] = rec_pose[t, 1]
+            path[j, t, 2] = rec_pose[t, 2]
+
+
+# --- the logs, checked and flattened ------------------------------------------
+@dataclass
+class LogSet:
+    """Run logs of one environment, checked, with their steps flattened.
+
+    Rows of the flat arrays are the steps of all logs in order; log ``j`` owns
+    rows ``starts[j]:starts[j+1]``.
+    """
+
+    logs: list
+    world: World
+    robot: RobotConfig
+    rp: np.ndarray
+    bearings: np.ndarray
+    pose_source: str               # "tracker" or "odometry"
+    programs: list                 # Program per log
+    starts: np.ndarray             # int64[n_logs + 1]
+    steps: np.ndarray              # int64[N]: step index within its log
+    log_of: np.ndarray             # int64[N]
+    poses: np.ndarray              # float64[N, 3]: the pose source
+    odometry: np.ndarray           # float64[N, 3]
+    tracker: np.ndarray | None
+    sonar: np.ndarray              # float64[N, 24] logged readings
+    cmd: np.ndarray                # float64[N, 2]
+    warnings: list = field(default_factory=list)
+    skipped: list = field(default_factory=list)
+
+    @property
+    def n_logs(self) -> int:
+        return len(self.logs)
+
+    @property
+    def names(self) -> list:
+        return [lg.path.name for lg in self.logs]
+
+    def rows(self, js: Sequence[int]) -> np.ndarray:
+        return np.concatenate([np.arange(self.starts[j], self.starts[j + 1]) for j in js]) \
+            if len(js) else np.zeros(0, dtype=np.int64)
+
+
+def load_logs(paths: Sequence[str | Path], env: str | None = None) -> LogSet:
+    """Read, check and flatten run logs; bad input is a :class:`UsageError` naming the file."""
+    if not paths:
+        raise UsageError("no run logs given")
+    logs = runlog.read_runlogs(paths)
+    if not logs:
+        raise UsageError(f"no run logs (*.jsonl) found in {', '.join(map(str, paths))}")
+    names = sorted({lg.environment.get("name") for lg in logs})
+    if env is None:
+        if len(names) > 1:
+            raise UsageError(f"the logs come from mixed environments ({', '.join(map(str, names))}); "
+                             "diagnose one environment at a time",
+                             hint="pass the logs of one environment, or --env to name it")
+        world = _world_for(logs[0])
+    else:
+        world = load_world(env)
+        wrong = [lg for lg in logs if lg.environment.get("name") != world.name]
+        if wrong:
+            raise UsageError(f"{len(wrong)} log(s) were recorded in environment "
+                             f"{wrong[0].environment.get('name')!r} (e.g. {wrong[0].path.name}), "
+                             f"not in {world.name!r} given by --env")
+    for lg in logs:
+        sha = lg.environment.get("sha256")
+        if sha and world.sha256 and sha != world.sha256:
+            raise UsageError(f"{lg.path.name}: environment {world.name!r} differs from the file the log "
+                             f"was recorded in (sha256 {sha[:12]}... vs {world.sha256[:12]}...)")
+    warnings, skipped, kept, programs = [], [], [], []
+    for lg in logs:
+        if not lg.complete:
+            warnings.append(f"{lg.path.name}: truncated or unfinished; its {lg.n} complete steps are used")
+        if lg.n < 2:
+            skipped.append(lg.path.name)
+            warnings.append(f"{lg.path.name}: fewer than 2 steps; skipped")
+            continue
+        try:
+            programs.append(Program.parse(lg.controller))
+        except ValueError as exc:
+            raise UsageError(f"{lg.path.name}: the controller in the header does not parse: {exc}") from None
+        kept.append(lg)
+    if not kept:
+        raise UsageError("no usable run log (every log has fewer than 2 steps)")
+    h0 = kept[0].header
+    for lg in kept[1:]:
+        if abs(lg.header["control_period_s"] - h0["control_period_s"]) > 1e-9:
+            raise UsageError(f"{lg.path.name}: control period {lg.header['control_period_s']} s differs from "
+                             f"{h0['control_period_s']} s of {kept[0].path.name}")
+    robot = _robot_from_header(h0)
+    rp = robot_params(robot, SonarConfig())
+    rp[kernel.RP_STEPS] = max(int(round(lg.header["time_limit_s"] / robot.control_period_s)) for lg in kept)
+    has_tracker = all(lg.tracker is not None and not np.isnan(lg.tracker).any() for lg in kept)
+    source = "tracker" if has_tracker else "odometry"
+    for lg in kept:
+        if lg.odometry is None or np.isnan(lg.odometry).any():
+            if not has_tracker:
+                raise UsageError(f"{lg.path.name}: no pose on some steps (neither tracker nor odometry)")
+    lens = np.array([lg.n for lg in kept])
+    starts = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
+    cat = np.concatenate
+    odo = cat([lg.odometry if lg.odometry is not None else np.full((lg.n, 3), np.nan) for lg in kept])
+    trk = cat([lg.tracker for lg in kept]) if has_tracker else None
+    return LogSet(
+        logs=kept, world=world, robot=robot, rp=rp, bearings=sonar_bearings_rad(), pose_source=source,
+        programs=programs, starts=starts,
+        steps=cat([np.arange(n) for n in lens]).astype(np.int64),
+        log_of=cat([np.full(n, j) for j, n in enumerate(lens)]).astype(np.int64),
+        poses=np.ascontiguousarray(trk if has_tracker else odo), odometry=np.ascontiguousarray(odo),
+        tracker=trk, sonar=np.ascontiguousarray(cat([lg.sonar for lg in kept])),
+        cmd=np.ascontiguousarray(cat([np.stack([lg.cmd_turn, lg.cmd_speed], 1) for lg in kept])),
+        warnings=warnings, skipped=skipped)
+
+
+def _world_for(lg) -> World:
+    env = lg.environment
+    name, path = env.get("name"), env.get("file")
+    try:
+        return load_world(name)
+    except UsageError:
+        if path and Path(path).is_file():
+            return load_world(path)
+        raise UsageError(f"environment {name!r} of {lg.path.name} is not known here",
+                         hint="pass --env with the environment file") from None
+
+
+def _robot_from_header(h: dict) -> RobotConfig:
+    r = h["robot"]
+    origin = r.get("sonar_origin", "centre")
+    offset = float(r["radius_m"]) if origin == "centre" else 0.0
+    try:
+        return RobotConfig(radius_m=float(r["radius_m"]), speed_mps=float(r["speed_mps"]),
+                           turn_rate_rps=float(r["turn_rate_rps"]),
+                           control_period_s=float(h["control_period_s"]),
+                           time_limit_s=float(h["time_limit_s"]), sonar_origin=origin,
+                           sonar_max_m=float(r["sonar_max_m"]) - offset)
+    except ValueError as exc:
+        raise UsageError(f"run log header: {exc}") from None
+
+
+# --- replays --------------------------------------------------------------------
+def fx_vector(effects: Sequence) -> np.ndarray:
+    return fx_mod.pack(effects)
+
+
+def predict_sonar(ls: LogSet, fx: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+    """Simulated readings at the logged poses under ``fx`` (noise and cross-talk off).
+
+    Ring timing needs every step: with ``rows`` given and ring timing on, the
+    full replay is computed and then subset.
+    """
+    f = fx.copy()
+    f[fx_mod.NOISE_ABS] = 0.0
+    f[fx_mod.NOISE_REL] = 0.0
+    f[fx_mod.CROSSTALK_P] = 0.0
+    period = f[fx_mod.RING_PERIOD]
+    f[fx_mod.RING_PERIOD] = 0.0
+    rays = kernel.ray_table(ls.bearings, ls.rp, f)
+    if period > ls.robot.control_period_s:
+        base = np.empty((len(ls.steps), len(ls.bearings)))
+        sense_at_poses(ls.world.arrays, ls.poses, ls.steps, rays, ls.rp, f, base)
+        out = apply_ring(ls, base, period)
+        return out if rows is None else out[rows]
+    r = np.arange(len(ls.steps)) if rows is None else rows
+    out = np.empty((len(r), len(ls.bearings)))
+    sense_at_poses(ls.world.arrays, np.ascontiguousarray(ls.poses[r]), np.ascontiguousarray(ls.steps[r]),
+                   rays, ls.rp, f, out)
+    return out
+
+
+def apply_ring(ls: LogSet, base: np.ndarray, period: float) -> np.ndarray:
+    """Readings under ring timing from a full-step replay ``base`` (exactly kernel.sense's rule)."""
+    idx = np.empty(base.shape, dtype=np.int64)
+    ring_fire_index(ls.steps, ls.starts, float(period), ls.robot.control_period_s, base.shape[1], idx)
+    out = np.empty_like(base)
+    gather(base, idx, out)
+    return out
+
+
+def predict_velocities(ls: LogSet, fx: np.ndarray) -> np.ndarray:
+    out = np.empty((len(ls.steps), 2))
+    actuate_logged(ls.cmd, ls.starts, ls.rp, fx, out)
+    return out
+
+
+def motion_residual(ls: LogSet, fx: np.ndarray, poses: np.ndarray | None = None) -> np.ndarray:
+    """(N, 3) along / lateral / heading residual of the one-period motion prediction."""
+    wv = predict_velocities(ls, fx)
+    out = np.empty((len(ls.steps), 3))
+    motion_residuals(ls.poses if poses is None else poses, wv, ls.starts, ls.robot.control_period_s, out)
+    return out
+
+
+def odometry_residual(ls: LogSet, distance: float = 0.0, heading: float = 0.0) -> np.ndarray | None:
+    """Tracker increments minus odometry increments de-scaled by (1 + error): (N, 2)
+    along-track (m) and heading (rad); NaN on the last row of each log.  None without a tracker."""
+    if ls.tracker is None:
+        return None
+    odo, trk = ls.odometry, ls.tracker
+    d_odo = np.diff(odo, axis=0, append=odo[-1:])
+    d_trk = np.diff(trk, axis=0, append=trk[-1:])
+    a_odo = np.hypot(d_odo[:, 0], d_odo[:, 1])
+    th_mid = trk[:, 2] + 0.5 * _wrap(d_trk[:, 2])
+    a_trk = d_trk[:, 0] * np.cos(th_mid) + d_trk[:, 1] * np.sin(th_mid)
+    out = np.stack([a_trk - a_odo / (1.0 + distance), _wrap(d_trk[:, 2]) - _wrap(d_odo[:, 2]) / (1.0 + heading)], 1)
+    last = ls.starts[1:] - 1
+    out[last] = np.nan
+    return out
+
+
+def _wrap(a):
+    return np.arctan2(np.sin(a), np.cos(a))
+
+
+def decision_residual(ls: LogSet) -> np.ndarray:
+    """Interpreter command minus logged command, per step (exactly 0 when nothing differs)."""
+    out = np.empty(len(ls.steps))
+    for j, prog in enumerate(ls.programs):
+        a, b = ls.starts[j], ls.starts[j + 1]
+        decide_logged(prog.codes, prog.spans, np.ascontiguousarray(ls.sonar[a:b]),
+                      np.ascontiguousarray(ls.cmd[a:b, 0]), ls.robot.turn_rate_rps, out[a:b])
+    return out - ls.cmd[:, 0]
+
+
+@dataclass
+class Behaviour:
+    """Closed-loop re-runs of the logged cases in a simulator, against the logs."""
+
+    sim_survival_s: np.ndarray
+    log_survival_s: np.ndarray
+    sim_raw: np.ndarray
+    log_raw: np.ndarray
+    path_distance_m: np.ndarray     # mean distance between the paths over their common time
+    part_time_s: np.ndarray         # when the paths first part by more than PART_M (NaN: never)
+    part_place: np.ndarray          # (n, 2) where (on the logged path)
+    sim_paths: list
+    sim_reason: list
+
+
+PART_M = 0.10   # paths "part" when they are this far apart (choice: ~ one robot step of 1 s)
+
+
+def behaviour(ls: LogSet, fx: np.ndarray, js: Sequence[int] | None = None, seed: int = 0,
+              fitness: str = "sqrt") -> Behaviour:
+    """Re-run each logged case (controller + start pose) in the simulator with ``fx``."""
+    js = list(range(ls.n_logs)) if js is None else list(js)
+    pop = tree.Population.from_programs([ls.programs[j].codes for j in js])
+    m = len(js)
+    n_steps = int(ls.rp[kernel.RP_STEPS])
+    starts = np.ascontiguousarray(np.stack([ls.logs[j].start_pose for j in js]))
+    survival, rotation = np.zeros(m), np.zeros(m)
+    reason, nsteps = np.zeros(m, dtype=np.int64), np.zeros(m, dtype=np.int64)
+    path = np.zeros((m, n_steps + 1, 3))
+    resimulate(pop.codes, pop.spans, pop.offsets, np.arange(m), ls.world.arrays, starts, ls.rp,
+               ls.bearings, fx, seed, np.array(js, dtype=np.int64), survival, rotation, reason, nsteps, path)
+    kind = fitness_code(fitness)
+    T, w = ls.robot.time_limit_s, ls.robot.turn_rate_rps
+    out = Behaviour(survival, np.zeros(m), np.zeros(m), np.zeros(m), np.zeros(m), np.full(m, np.nan),
+                    np.full((m, 2), np.nan), [], [])
+    for q, j in enumerate(js):
+        lg = ls.logs[j]
+        T_j = float(lg.header["time_limit_s"])
+        out.sim_raw[q] = case_raw_fitness(survival[q], rotation[q], kind, T_j, w)
+        lp = ls.poses[ls.starts[j]:ls.starts[j + 1]]
+        rot = float(np.unwrap(lp[:, 2])[-1] - lp[0, 2] + ls.cmd[ls.starts[j + 1] - 1, 0] * ls.robot.control_period_s)
+        out.log_survival_s[q] = lg.survival_s
+        out.log_raw[q] = case_raw_fitness(lg.survival_s, rot, kind, T_j, w)
+        sp = path[q, :nsteps[q] + 1]
+        n = min(len(sp), len(lp))
+        d = np.hypot(sp[:n, 0] - lp[:n, 0], sp[:n, 1] - lp[:n, 1])
+        out.path_distance_m[q] = float(d.mean())
+        far = np.flatnonzero(d > PART_M)
+        if len(far):
+            out.part_time_s[q] = far[0] * ls.robot.control_period_s
+            out.part_place[q] = lp[far[0], :2]
+        out.sim_paths.append(sp.copy())
+        out.sim_reason.append(kernel.REASONS[reason[q]])
+    del T
+    return out
+
+
+def lag_steps(ls: LogSet, max_lag: int = 15) -> int:
+    """Lag (periods) at the peak cross-correlation of commanded and observed turn rate."""
+    obs = np.diff(np.unwrap(ls.poses[:, 2]), append=np.nan)
+    best, best_c = 0, -np.inf
+    for lag in range(max_lag + 1):
+        ok = np.zeros(len(obs), dtype=bool)
+        ok[:len(obs) - lag] = True
+        ok &= (ls.steps >= lag)
+        # keep pairs inside one log
+        idx = np.flatnonzero(ok)
+        idx = idx[(idx + lag < len(obs)) & (ls.log_of[np.minimum(idx + lag, len(obs) - 1)] == ls.log_of[idx])]
+        a, b = ls.cmd[idx, 0], obs[idx + lag]
+        good = np.isfinite(b)
+        if good.sum() < 10 or a[good].std() == 0 or b[good].std() == 0:
+            continue
+        c = np.corrcoef(a[good], b[good])[0, 1]
+        if c > best_c:
+            best, best_c = lag, c
+    return best
+
+
+# --- where: the breakdowns ----------------------------------------------------------
+RANGE_BINS_M = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 5.0, 5.3)
+INCIDENCE_BINS_DEG = tuple(range(0, 91, 10))
+PLACE_CELL_M = 0.25
+
+
+def sensing_breakdown(ls: LogSet, sim: np.ndarray, rows: np.ndarray | None = None,
+                      geometry: tuple | None = None) -> dict:
+    """The sonar residual (logged - simulated) per sonar, range, incidence, place and time."""
+    rows = np.arange(len(ls.steps)) if rows is None else rows
+    L = ls.sonar[rows]
+    maxr = ls.robot.sonar_limit_m
+    both = (L >= maxr - _MAX_EPS) & (sim >= maxr - _MAX_EPS)
+    r = np.where(both, 0.0, L - sim)
+    a = np.abs(r)
+    out = {
+        "mean_abs_m": float(a.mean()),
+        "rms_m": float(np.sqrt((r ** 2).mean())),
+        "share_long": float((r > 0.05).mean()),
+        "share_short": float((r < -0.05).mean()),
+        "per_sonar_mean_abs_m": a.mean(axis=0).round(5).tolist(),
+        "per_sonar_share_long": (r > 0.05).mean(axis=0).round(5).tolist(),
+    }
+    rb = np.digitize(np.minimum(sim, RANGE_BINS_M[-1] - 1e-9), RANGE_BINS_M) - 1
+    out["per_range"] = [{"range_m": [RANGE_BINS_M[b], RANGE_BINS_M[b + 1]], "n": int((rb == b).sum()),
+                         "mean_abs_m": float(a[rb == b].mean()) if (rb == b).any() else None}
+                        for b in range(len(RANGE_BINS_M) - 1)]
+    if geometry is not None:
+        inc = np.degrees(geometry[1][rows])
+        ib = np.digitize(np.nan_to_num(inc, nan=-1.0), INCIDENCE_BINS_DEG) - 1
+        out["per_incidence"] = [{"incidence_deg": [INCIDENCE_BINS_DEG[b], INCIDENCE_BINS_DEG[b + 1]],
+                                 "n": int((ib == b).sum()),
+                                 "mean_abs_m": float(a[ib == b].mean()) if (ib == b).any() else None,
+                                 "share_long": float((r[ib == b] > 0.05).mean()) if (ib == b).any() else None}
+                                for b in range(len(INCIDENCE_BINS_DEG) - 1)]
+    xy = ls.poses[rows, :2]
+    x0, y0, x1, y1 = ls.world.free_space.bounds
+    nx = max(1, int(math.ceil((x1 - x0) / PLACE_CELL_M)))
+    ny = max(1, int(math.ceil((y1 - y0) / PLACE_CELL_M)))
+    cx = np.clip(((xy[:, 0] - x0) / PLACE_CELL_M).astype(int), 0, nx - 1)
+    cy = np.clip(((xy[:, 1] - y0) / PLACE_CELL_M).astype(int), 0, ny - 1)
+    cell = cy * nx + cx
+    sums = np.bincount(cell, weights=a.mean(axis=1), minlength=nx * ny)
+    cnt = np.bincount(cell, minlength=nx * ny)
+    grid = np.where(cnt > 0, sums / np.maximum(cnt, 1), np.nan).reshape(ny, nx)
+    out["place"] = {"x0": x0, "y0": y0, "cell_m": PLACE_CELL_M,
+                    "mean_abs_m": [[None if not np.isfinite(v) else round(float(v), 5) for v in row] for row in grid]}
+    worst = np.unravel_index(np.nanargmax(grid), grid.shape) if np.isfinite(grid).any() else None
+    if worst is not None:
+        out["worst_place_xy"] = [x0 + (worst[1] + 0.5) * PLACE_CELL_M, y0 + (worst[0] + 0.5) * PLACE_CELL_M]
+    tb = (ls.steps[rows] * ls.robot.control_period_s // 30).astype(int)
+    out["per_time_30s"] = [float(a[tb == b].mean()) if (tb == b).any() else None for b in range(int(tb.max()) + 1)]
+    return out
