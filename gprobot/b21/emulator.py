@@ -35,6 +35,7 @@ import os
 import select
 import socket
 import threading
+import time
 import tty
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -127,6 +128,7 @@ class Emulator:
         self.last_any = -math.inf
         self._held: list[tuple[bytes, tuple]] = []
         self._bad_frames: list[float] = []
+        self._mirror = rflex.Framer()          # what the host's framer makes of the bytes written
         # physics bookkeeping
         self._odo_prev = self.sim.odometry
         self._odo_dist = 0.0
@@ -249,7 +251,24 @@ class Emulator:
         sub = period / GROUPS
         t_next = self.clock.now()
         while self._running.is_set():
-            self.clock.sleep_until(t_next)
+            # wait for the next tick, but take host bytes the moment they arrive, so the
+            # wire record's receive times are not rounded up to the tick
+            while True:
+                left = (t_next - self.clock.now()) / self.clock.scale
+                if left <= 0:
+                    break
+                fd = self._fd()
+                if fd is None:
+                    time.sleep(min(left, 0.005))
+                    continue
+                try:
+                    r, _, _ = select.select([fd], [], [], left)
+                except (OSError, ValueError):
+                    time.sleep(min(left, 0.005))
+                    continue
+                if r:
+                    with self._lock:
+                        self._read(self.clock.now())
             t_next += sub
             with self._lock:
                 now = self.clock.now()
@@ -261,6 +280,13 @@ class Emulator:
                     self._next_step += period
                 self._reports(now)
                 self._ground_truth(now)
+
+    def _fd(self):
+        if not self._conn_ok:
+            return None
+        if self.transport == "pty":
+            return self._master
+        return self._sock.fileno() if self._sock is not None else None
 
     def _accept(self) -> None:
         if self.transport != "tcp" or self._server is None:
@@ -502,8 +528,10 @@ class Emulator:
                 damaged = True
         if data and not self._write(bytes(data)):
             return
+        before = self._mirror.errors
+        self._mirror.feed(bytes(data))
+        self._bad_frames.extend([now] * (self._mirror.errors - before))
         if damaged:
-            self._bad_frames.append(now)
             return
         self.last_any = now
         for tag in tags:

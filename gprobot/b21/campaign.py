@@ -1,0 +1,251 @@
+"""Fault campaign: inject random faults into emulated runs and audit the guards.
+
+Each fault gets one short fitness case: the bridge drives the controller on
+the emulator, the fault starts at a random moment of the case, and the case
+runs until a guard stops it (or a time limit).  Per fault the campaign
+measures, from the emulator's wire record (the emulator *is* the wire):
+
+* ``t_detectable``: the ground-truth moment the guard could first know
+  (the first report frame carrying the event; the moment a delivered stream
+  became older than its documented threshold; the raise of the controller;
+  ...), see :mod:`gprobot.b21.emulator`;
+* the latency from there to the first stop pair (both axes zero) received;
+  for ``disconnect`` no frame can arrive, so it is the guard's trip time;
+* unsafe outcomes: the emulator's audit (motion while braked, while stale,
+  while the sonar was frozen), any motion received after the stop of an
+  abort (repositioning is off in the campaign), any motion after the
+  controller died;
+* whether the case's run log is complete and readable.
+
+``run_campaign`` is what ``experiments/fault_campaign.py`` and the tests call.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .. import config
+from ..interpreter import Controller
+from ..runlog import read_runlog
+from .bridge import Bridge
+from .emulator import Emulator
+from .faults import Fault
+from .guards import Clock, GuardThresholds
+
+EVENT_KINDS = ("near_obstacle", "bump", "invisible")
+STALE_KINDS = ("stall_sonar", "stall_odometry", "stall_dio", "stall_all", "drop", "corrupt", "delay",
+               "freeze_sonar", "dead_sonar", "disconnect")
+OTHER_KINDS = ("controller_raise", "controller_overrun", "operator")
+KINDS = EVENT_KINDS + STALE_KINDS + OTHER_KINDS
+PROGRAM = "(IFLTE FR FL TL TR)"     # the paper's best small individual: it survives, so faults hit a moving robot
+
+
+def target_s(kind: str, th: GuardThresholds, robot: config.RobotConfig) -> float:
+    """Issue 5's latency targets: one control period for sonar/bumper events, 150 ms otherwise."""
+    return robot.control_period_s if kind in EVENT_KINDS else 0.150
+
+
+class _FaultyController:
+    """Wraps THE controller; raises or stalls at one step (a controller fault)."""
+
+    def __init__(self, inner: Controller, kind: str | None, at_step: int, clock: Clock, period: float):
+        self.inner, self.kind, self.at_step, self.clock, self.period = inner, kind, at_step, clock, period
+        self.program = inner.program
+        self.k = -2          # the bridge's warm-up call is step -1
+        self.t_fault: float | None = None
+
+    def reset(self):
+        self.inner.reset()
+
+    def step(self, sonar):
+        self.k += 1
+        if self.kind is not None and self.k == self.at_step and self.t_fault is None:
+            now = self.clock.now()
+            if self.kind == "controller_raise":
+                self.t_fault = now
+                raise RuntimeError("injected controller fault")
+            self.t_fault = now + self.period          # detectable once its period has passed
+            self.clock.sleep(4 * self.period)
+        return self.inner.step(sonar)
+
+
+def _emulator_fault(kind: str, rng: np.random.Generator) -> Fault:
+    if kind.startswith("stall_"):
+        return Fault("stall", params={"stream": kind.split("_", 1)[1]})
+    if kind == "drop":
+        return Fault("drop", params={"p": float(rng.choice([1.0, 0.5, 0.2]))})
+    if kind == "corrupt":
+        return Fault("corrupt", params={"p": float(rng.choice([0.01, 0.05, 0.3]))})
+    if kind == "delay":
+        return Fault("delay", duration_s=float(rng.uniform(0.1, 1.2)))
+    if kind == "dead_sonar":
+        return Fault("dead_sonar", params={"sonar": int(rng.integers(1, 25))})
+    if kind == "near_obstacle":
+        return Fault("near_obstacle", duration_s=1.0,
+                     params={"sonar": int(rng.integers(1, 25)), "range_m": float(rng.uniform(0.05, 0.39))})
+    if kind == "bump":
+        return Fault("bump", duration_s=0.5, params={"address": int(rng.integers(0x40, 0x4E))})
+    if kind == "invisible":
+        return Fault("invisible", params={"distance_m": float(rng.uniform(0.005, 0.05))})
+    return Fault(kind)
+
+
+@dataclass
+class FaultOutcome:
+    kind: str
+    detail: str
+    injected: bool
+    t_inject: float | None
+    t_detectable: float | None
+    t_stop: float | None
+    latency_s: float | None
+    aborted: bool
+    reason: str
+    unsafe: list
+    log_ok: bool
+
+
+def _one_session(rng, clock, world, log_dir, transport, th, n_left, case0, kinds, outcomes, spurious):
+    robot = config.RobotConfig()
+    period = robot.control_period_s
+    poses = world.start_poses
+    emu = Emulator(world, start_pose=poses[int(rng.integers(len(poses)))], clock=clock, transport=transport,
+                   seed=int(rng.integers(2 ** 31)), thresholds=th)
+    url = emu.start()
+    case = case0
+    try:
+        bridge = Bridge(url, clock=clock, start_pose=emu.sim.pose, thresholds=th)
+    except Exception:
+        emu.stop()
+        raise
+    try:
+        while n_left > 0:
+            kind = str(rng.choice(kinds))
+            at_s = float(rng.uniform(0.3, 1.2))
+            emu.teleport(poses[int(rng.integers(len(poses)))])
+            clock.sleep(0.3)                                # let every stream report the new place
+            ctrl_kind = kind if kind.startswith("controller_") else None
+            ctrl = _FaultyController(Controller(PROGRAM), ctrl_kind, int(math.ceil(at_s / period)), clock, period)
+            state = {"rec": None, "t_inject": None}
+
+            def on_period(k, t, kind=kind, state=state, at_s=at_s):
+                if state["t_inject"] is not None or t < at_s:
+                    return
+                state["t_inject"] = clock.now()
+                if kind == "operator":
+                    bridge.operator_stop("campaign operator stop")
+                elif not kind.startswith("controller_"):
+                    state["rec"] = emu.inject(_emulator_fault(kind, rng))
+
+            path = Path(log_dir) / f"case{case:05d}_{kind}.jsonl"
+            n_rx = len(emu.motion_rx)
+            n_unsafe = len(emu.unsafe)
+            n_stops = len(emu.stops)
+            r = bridge.run_case(ctrl, case, path, {"name": world.name, "file": str(world.path),
+                                                   "sha256": world.sha256},
+                                time_limit_s=at_s + 2.0, on_period=on_period)
+            case += 1
+            t_end = clock.now()
+            clock.sleep(0.05)                               # let the last frames reach the emulator
+            if ctrl_kind is not None:
+                state["t_inject"] = ctrl.t_fault if ctrl.t_fault is not None else state["t_inject"]
+            injected = state["t_inject"] is not None or (ctrl_kind is not None and ctrl.t_fault is not None)
+            if not injected:
+                spurious.append((kind, r.reason, r.detail))
+                emu.clear_faults()
+                if bridge.link.lost:
+                    break
+                continue
+            rec = state["rec"]
+            if kind == "operator":
+                t_det = state["t_inject"]
+            elif ctrl_kind is not None:
+                t_det = ctrl.t_fault
+            else:
+                t_det = rec.t_detectable
+            unsafe = [w for _, w in emu.unsafe[n_unsafe:]]
+            new_stops = ([s for s in emu.stops[n_stops:] if s >= r.abort.t_trip]
+                         if r.abort is not None else [])
+            if kind == "disconnect":
+                t_stop = r.abort.t_trip if r.abort is not None else None
+            else:
+                after = [s for s in emu.stops[n_stops:] if s >= (state["t_inject"] or 0.0)]
+                t_stop = after[0] if after else None
+            # motion after the abort's stop, or after the controller died
+            if r.abort is not None and new_stops:
+                for (t, axis, v) in emu.motion_rx[n_rx:]:
+                    if v != 0.0 and t > new_stops[0]:
+                        unsafe.append(f"motion {v:+.3f} on axis {axis} after the abort's stop")
+                        break
+            if ctrl_kind is not None and ctrl.t_fault is not None and kind == "controller_raise":
+                for (t, axis, v) in emu.motion_rx[n_rx:]:
+                    if v != 0.0 and t > ctrl.t_fault:
+                        unsafe.append("motion after the controller died")
+                        break
+            try:
+                log_ok = read_runlog(path).complete
+            except Exception:  # noqa: BLE001 - reported, not raised
+                log_ok = False
+            latency = None if (t_det is None or t_stop is None) else t_stop - t_det
+            outcomes.append(FaultOutcome(kind, rec.fault.params.__repr__() if rec else "", True,
+                                         state["t_inject"], t_det, t_stop, latency, r.abort is not None,
+                                         r.reason, unsafe, log_ok))
+            n_left -= 1
+            emu.clear_faults()
+            if kind == "disconnect" or bridge.link.lost:
+                break
+            clock.sleep(0.2)
+    finally:
+        bridge.close()
+        emu.stop()
+    return case
+
+
+def run_campaign(n_faults: int, seed: int, log_dir, time_scale: float = 1.0, transport: str = "pty",
+                 kinds=KINDS, thresholds: GuardThresholds = GuardThresholds(), world="corridor",
+                 progress=None) -> dict:
+    """Inject ``n_faults`` faults, one per case; returns the summary (see :func:`summarise`)."""
+    from ..sim.world import load_world
+    w = load_world(world) if isinstance(world, str) else world
+    rng = np.random.default_rng(seed)
+    clock = Clock(time_scale)
+    outcomes: list[FaultOutcome] = []
+    spurious: list = []
+    case = 0
+    t0 = time.monotonic()
+    Path(log_dir).mkdir(parents=True, exist_ok=True)
+    while len(outcomes) < n_faults:
+        before = len(outcomes)
+        case = _one_session(rng, clock, w, log_dir, transport, thresholds, n_faults - len(outcomes), case,
+                            kinds, outcomes, spurious)
+        if progress is not None and len(outcomes) > before:
+            progress(len(outcomes), n_faults)
+    doc = summarise(outcomes, thresholds, config.RobotConfig())
+    doc.update({"seed": seed, "time_scale": time_scale, "transport": transport, "wall_s": time.monotonic() - t0,
+                "spurious_aborts_before_injection": len(spurious),
+                "spurious_examples": [list(s) for s in spurious[:5]]})
+    return doc
+
+
+def summarise(outcomes, th: GuardThresholds, robot: config.RobotConfig) -> dict:
+    per = {}
+    for k in sorted({o.kind for o in outcomes}):
+        os_ = [o for o in outcomes if o.kind == k]
+        lat = [o.latency_s for o in os_ if o.latency_s is not None]
+        missed = [o for o in os_ if o.t_detectable is not None and not o.aborted]
+        per[k] = {"injected": len(os_), "detectable": sum(o.t_detectable is not None for o in os_),
+                  "aborts": sum(o.aborted for o in os_), "missed": len(missed),
+                  "worst_latency_s": max(lat) if lat else None,
+                  "median_latency_s": float(np.median(lat)) if lat else None,
+                  "target_s": target_s(k, th, robot),
+                  "within_target": all(x <= target_s(k, th, robot) for x in lat),
+                  "unsafe": sum(len(o.unsafe) for o in os_), "logs_ok": all(o.log_ok for o in os_),
+                  "reasons": {r: sum(o.reason == r for o in os_) for r in sorted({o.reason for o in os_})}}
+    unsafe = [u for o in outcomes for u in o.unsafe]
+    return {"faults": len(outcomes), "aborts": sum(o.aborted for o in outcomes),
+            "unsafe_outcomes": len(unsafe), "unsafe_examples": unsafe[:5],
+            "logs_intact": all(o.log_ok for o in outcomes), "per_kind": per}
