@@ -340,8 +340,8 @@ class Guard:
 
     def on_link_lost(self, exc: BaseException | str, t: float) -> None:
         with self._lock:
+            self.trip("link_lost", f"link lost: {exc}", t_detect=t)   # still try to write the stop
             self._link_dead = True
-            self.trip("link_lost", f"link lost: {exc}", t_detect=t)
 
     # -- checks -------------------------------------------------------------------------
     def _check_sonar(self, idx: list[int], t: float) -> None:
