@@ -85,31 +85,43 @@ def hash_normal(seed, a, b, c):
 
 # --- sensing --------------------------------------------------------------
 @numba.njit(cache=True, nogil=True)
-def ray_range(world, px, py, dx, dy, max_t, fx):
-    """Range (m) of one ray from a transducer after the ray effects; ``max_t`` = no echo."""
-    t, seg = cast_ray(world, px, py, dx, dy, max_t)
+def ray_effects(world, px, py, dx, dy, t, seg, max_t, fx):
+    """The ray effects on a first hit (t, seg): blind zone, specular loss, multipath.
+
+    Returns the range the transducer reports for this ray (``max_t`` = no echo).
+    """
     if seg < 0 or t < fx[_FX_BLIND]:
         return max_t
     crit = fx[_FX_SPEC_ANGLE]
-    if crit < 0.5 * math.pi and incidence_rad(world, seg, dx, dy) > crit:
-        if fx[_FX_SPEC_MODE] < 0.5:
-            return max_t
-        # one mirror bounce: reflect about the wall and follow the ray once more
-        ex = world.segments[seg, 2] - world.segments[seg, 0]
-        ey = world.segments[seg, 3] - world.segments[seg, 1]
-        n = math.hypot(ex, ey)
-        nx = ey / n
-        ny = -ex / n
-        dn = dx * nx + dy * ny
-        rx = dx - 2.0 * dn * nx
-        ry = dy - 2.0 * dn * ny
-        qx = px + t * dx + 1e-9 * rx
-        qy = py + t * dy + 1e-9 * ry
-        t2, seg2 = cast_ray(world, qx, qy, rx, ry, max_t - t)
-        if seg2 < 0 or incidence_rad(world, seg2, rx, ry) > crit:
-            return max_t
-        return t + t2
-    return t
+    if crit >= 0.5 * math.pi or incidence_rad(world, seg, dx, dy) <= crit:
+        return t
+    if fx[_FX_SPEC_MODE] < 0.5:
+        return max_t                   # specular: the echo leaves and never returns
+    # one mirror bounce (multipath): reflect about the wall and follow the ray once more
+    ex = world.segments[seg, 2] - world.segments[seg, 0]
+    ey = world.segments[seg, 3] - world.segments[seg, 1]
+    n = math.hypot(ex, ey)
+    nx = ey / n
+    ny = -ex / n
+    dn = dx * nx + dy * ny
+    rx = dx - 2.0 * dn * nx
+    ry = dy - 2.0 * dn * ny
+    t2, seg2 = cast_ray(world, px + t * dx + 1e-9 * rx, py + t * dy + 1e-9 * ry, rx, ry, max_t - t)
+    if seg2 < 0 or incidence_rad(world, seg2, rx, ry) > crit:
+        return max_t
+    return t + t2
+
+
+@numba.njit(cache=True, nogil=True)
+def ray_effects_on(fx):
+    return fx[_FX_BLIND] > 0.0 or fx[_FX_SPEC_ANGLE] < 0.5 * math.pi
+
+
+@numba.njit(cache=True, nogil=True)
+def ray_range(world, px, py, dx, dy, max_t, fx):
+    """Range (m) of one ray from a transducer after the ray effects; ``max_t`` = no echo."""
+    t, seg = cast_ray(world, px, py, dx, dy, max_t)
+    return ray_effects(world, px, py, dx, dy, t, seg, max_t, fx)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -151,6 +163,7 @@ def sense(world, x, y, th, rays, rp, fx, seed, case_key, step, readings, scratch
     period = fx[_FX_RING]
     sig_a = fx[_FX_NOISE_ABS]
     sig_r = fx[_FX_NOISE_REL]
+    effects_on = ray_effects_on(fx)
     c = math.cos(th)
     s = math.sin(th)
     n = rays.shape[0]
@@ -168,7 +181,13 @@ def sense(world, x, y, th, rays, rp, fx, seed, case_key, step, readings, scratch
         for j in range(n_rays):
             lx = rays[i, j, 0]
             ly = rays[i, j, 1]
-            r = ray_range(world, px, py, c * lx - s * ly, s * lx + c * ly, max_tr, fx)
+            dx = c * lx - s * ly
+            dy = s * lx + c * ly
+            # one call site of the caster in this loop, so that LLVM inlines it (2x faster
+            # than calling through ray_range); the effects run only when switched on
+            r, seg = cast_ray(world, px, py, dx, dy, max_tr)
+            if effects_on:
+                r = ray_effects(world, px, py, dx, dy, r, seg, max_tr, fx)
             if r < best:
                 best = r
         if best < max_tr:
