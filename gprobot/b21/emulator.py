@@ -8,7 +8,7 @@ It is a complete backend, as strict as the base is documented to be
   ``SONAR_RUN`` mode 2, each at the requested period (microseconds assumed);
 * velocity comes only from ``MOT_AXIS_SET_DIR``; a braked base does not move;
   a command outside the base's range (> 1 m/s, > 3 rad/s) is rejected; a host
-  frame with a bare 0x1B is counted as misparsed and dropped;
+  frame with a 0x1B inside (bare or as ``1B 00``) is counted as misparsed and dropped;
 * the firmware failsafe: no motion command for ``failsafe_s`` stops the base
   (the real interval is unknown, research 4.1);
 * reports are sent as the base does: a ``MOT_SYSTEM_REPORT`` per axis,
@@ -323,10 +323,10 @@ class Emulator:
             return
         if not data:
             return
-        bare = self.framer.bare_escapes
         for pkt in self.framer.feed(data):
-            if self.framer.bare_escapes != bare:   # the firmware misparses a bare 0x1B (research 1.2)
-                bare = self.framer.bare_escapes
+            # the firmware misparses 0x1B inside a host frame (research 1.2); whether it would
+            # accept "1B 00" is unverified, so a strict base takes neither
+            if rflex.has_escape(pkt.port, pkt.opcode, pkt.data, pkt.pkt_id):
                 self.misparsed += 1
                 continue
             self._handle(pkt, now)
