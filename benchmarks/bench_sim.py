@@ -1,0 +1,89 @@
+"""Simulator speed: real-time factor per core, and the wall time of the default `gprobot evolve`.
+
+    python benchmarks/bench_sim.py                 # RTF + 3 default evolve runs
+    python benchmarks/bench_sim.py --evolve-runs 0 # RTF only
+
+Real-time factor = simulated seconds per wall second on one core (numba threads = 1), nominal
+5-ray sonar model, with a controller that never circles (so no cycle is skipped): the paper's best
+individual (IFLTE FR FL TL TR), which survives every 300 s case in the corridor, plus a wall
+follower in the large environment.  Evolve: population 75, 50 generations, 3 cases, corridor, JIT
+warm (one evaluation before timing), all cores; median of the runs; peak memory = max RSS of the
+process.  Not a test: the machines are shared, so the script prints the load average beside the
+figures.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import time
+
+import numba
+import numpy as np
+
+from gprobot import evolve, tree
+from gprobot.config import GPConfig
+from gprobot.sim.simulator import Simulator
+
+FOLLOWER = "(IFLTE FR FL TL TR)"
+
+
+def cpu_name() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+        for line in out.splitlines():
+            if line.startswith("Model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def real_time_factor(env: str, program: str, repeats: int) -> tuple[float, float]:
+    numba.set_num_threads(1)
+    sim = Simulator(env, cases=3, threads=1)
+    pop = tree.Population.from_sexprs([program] * 4)
+    res = sim.evaluate_cases(pop)          # compile / warm
+    simulated = float(res.survival_s.sum())
+    walls = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        sim.evaluate_cases(pop)
+        walls.append(time.perf_counter() - t0)
+    wall = statistics.median(walls)
+    return simulated / wall, simulated / 0.1 / wall
+
+
+def evolve_once(seed: int) -> float:
+    sim = Simulator("corridor", cases=3)
+    sim(tree.Population.from_sexprs([FOLLOWER]), 0)   # JIT warm
+    t0 = time.perf_counter()
+    evolve.run(GPConfig(), sim, seed=seed)
+    return time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--evolve-runs", type=int, default=3)
+    args = ap.parse_args()
+    print(f"machine: {cpu_name()}, {os.cpu_count()} cores; load average {os.getloadavg()}")
+    for env in ("corridor", "large"):
+        rtf, steps = real_time_factor(env, FOLLOWER, args.repeats)
+        print(f"real-time factor, {env:8s}: {rtf:10.0f} simulated s per wall s per core "
+              f"({steps:.0f} control steps/s)")
+    if args.evolve_runs:
+        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+        walls = [evolve_once(seed) for seed in range(1, args.evolve_runs + 1)]
+        rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        print(f"default evolve (75 x 50, 3 cases, corridor, {numba.get_num_threads()} threads): "
+              f"median {statistics.median(walls):.1f} s over seeds 1..{args.evolve_runs} "
+              f"({', '.join(f'{w:.1f}' for w in walls)}); peak memory {rss_mb:.0f} MB")
+    print(f"load average after: {os.getloadavg()}")
+
+
+if __name__ == "__main__":
+    main()
