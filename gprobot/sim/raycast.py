@@ -198,18 +198,18 @@ def cast_ray(arr, ox, oy, dx, dy, max_t):
 
 @numba.njit(cache=True, nogil=True, inline="always", error_model="numpy", fastmath=_FM)
 def _point_seg_dist(ax, ay, ex, ey, x, y):
-    """Distance from (x, y) to the segment (a, a + e)."""
+    """Distance from (x, y) to the segment (a, a + e); exactly 0 for points on an axis wall."""
     wx = x - ax
     wy = y - ay
+    along = wx * ex + wy * ey
+    if along <= 0.0:
+        return math.sqrt(wx * wx + wy * wy)
     ee = ex * ex + ey * ey
-    u = (wx * ex + wy * ey) / ee if ee > 0.0 else 0.0
-    if u < 0.0:
-        u = 0.0
-    elif u > 1.0:
-        u = 1.0
-    qx = wx - u * ex
-    qy = wy - u * ey
-    return math.sqrt(qx * qx + qy * qy)
+    if along >= ee:
+        qx = wx - ex
+        qy = wy - ey
+        return math.sqrt(qx * qx + qy * qy)
+    return abs(wx * ey - wy * ex) / math.sqrt(ee)
 
 
 @numba.njit(**_KERNEL)
