@@ -80,7 +80,7 @@ def closure(ls: replay.LogSet, held: Sequence[int], effects: Sequence[fx_mod.Eff
         o0r = replay.odometry_residual(ls)
         o1r = replay.odometry_residual(ls, fx1[fx_mod.ODO_DIST], fx1[fx_mod.ODO_HEAD])
         levels["odometry_rms_along_m"] = (_rms(o0r[mask, 0]), _rms(o1r[mask, 0]))
-        levels["odometry_rms_heading_rad"] = (_rms(o0r[mask, 1]), _rms(o1r[mask, 1]))
+        levels["odometry_rms_heading_rad"] = (_rms(o0r[mask, 2]), _rms(o1r[mask, 2]))
     b0 = replay.behaviour(ls, fx0, held, seed=seed, fitness=fitness)
     b1 = replay.behaviour(ls, fx1, held, seed=seed, fitness=fitness) if effects else b0
     s0, s1 = _beh_summary(b0), _beh_summary(b1)

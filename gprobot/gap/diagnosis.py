@@ -72,22 +72,24 @@ def _motion_sigma(res: np.ndarray, part: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _gaussian_part(ls, data_cls, res0, part, train, held, names, rng, bar):
-    """Fit a Gaussian-residual part (motion or odometry) in up to two passes of its noise spread."""
+    """Fit a Gaussian-residual part (motion or odometry).
+
+    Its noise spread is the smallest robust spread left by any fitted
+    candidate (a systematic effect inflates the nominal residual's spread).
+    """
     raw, sig = _motion_sigma(res0, part)
-    for _ in range(2):
-        data = data_cls(ls, sig)
-        ev0 = data.evaluate(())
-        floor = _per_log_floor(ev0[3], np.minimum(raw, sig), sig)
-        pg = fit.detect(fit.PartGap(part, ev0, floor, list(train), list(held)))
-        if not pg.has_gap:
-            return pg, data
+    data = data_cls(ls, sig)
+    for name in names:
+        f = fit.fit_candidate(data, fit.CANDIDATES[name], train, held, rng=rng)
+        r2, s2 = _motion_sigma(data.residual(f.effects), part)
+        if np.sum(s2 ** 2) < np.sum(sig ** 2):
+            raw, sig = r2, s2
+    data = data_cls(ls, sig)
+    ev0 = data.evaluate(())
+    floor = _per_log_floor(ev0[3], np.minimum(raw, sig), sig)
+    pg = fit.detect(fit.PartGap(part, ev0, floor, list(train), list(held)))
+    if pg.has_gap:
         pg = fit.explain_part(pg, data, names, rng=rng, progress=bar)
-        # the data's own spread is best seen through the best-fitting model
-        best = pg.explanation.effects if pg.explanation is not None else ()
-        raw2, sig2 = _motion_sigma(data.residual(best), part)
-        if np.all(sig2 >= 0.8 * sig):
-            return pg, data
-        raw, sig = raw2, sig2
     return pg, data
 
 
@@ -124,11 +126,11 @@ def diagnose(paths: Sequence[str | Path], env: str | None = None, fitness: str =
         sig_xy = sig_th = 0.0
     S_nom = replay.predict_sonar(ls, fx0, rows)
     pert = ls.poses[rows] + rng.normal(size=(len(rows), 3)) * np.array([sig_xy, sig_xy, sig_th])
-    S_pert = _predict_at(ls, fx0, rows, pert)
+    S_pert = replay.predict_sonar_at(ls, fx0, rows, pert)
     maxr = ls.robot.sonar_limit_m
     both = (S_nom >= maxr - 1e-6) & (S_pert >= maxr - 1e-6)
     floor = fit.FloorDensity((S_nom - S_pert)[~both], maxr, fit.MIN_SIGMA["sensing"])
-    sdata = fit.SensingData(ls, rows, floor)
+    sdata = fit.SensingData(ls, rows, floor, pert)
     ev0 = sdata.evaluate(())
     spg = fit.detect(fit.PartGap("sensing", ev0, np.zeros(ls.n_logs), list(train), list(held)))
     bar(1)
@@ -193,7 +195,7 @@ def diagnose(paths: Sequence[str | Path], env: str | None = None, fitness: str =
     if ls.tracker is not None:
         ores = replay.odometry_residual(ls)
         drift = [float(np.hypot(*(ls.odometry[b - 1, :2] - ls.tracker[b - 1, :2]))) for b in ls.starts[1:]]
-        where["odometry"] = {"rms_along_m": _rms(ores[:, 0]), "rms_heading_rad": _rms(ores[:, 1]),
+        where["odometry"] = {"rms_along_m": _rms(ores[:, 0]), "rms_heading_rad": _rms(ores[:, 2]),
                              "end_drift_m_mean": float(np.mean(drift))}
     pose_cost = _pose_source_cost(ls, rows, S_nom)
     doc = {

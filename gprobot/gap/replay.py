@@ -140,29 +140,69 @@ def actuate_logged(cmd, starts, rp, fx, out):
 
 
 @numba.njit(cache=True)
-def motion_residuals(poses, wv, starts, dt, out):
-    """Logged pose k+1 minus pose k moved one period under (w, v)_k, in the robot frame
-    of pose k: along-track (m), lateral (m), heading (rad).  The last row of each log is NaN."""
+def motion_residuals(poses, wv, starts, dt, horizon, out):
+    """Logged pose k+H minus pose k moved H periods under the predicted (w, v), in the
+    robot frame of pose k: along-track (m), lateral (m), heading (rad).
+
+    Windows start at every H-th step of each log and do not overlap, so their
+    residuals are independent; the other rows are NaN.  A horizon of several
+    periods lets a small systematic effect (a speed scale) grow above the
+    pose noise, which stays the same.
+    """
     p = np.empty(3)
+    for k in range(out.shape[0]):
+        out[k, 0] = np.nan
+        out[k, 1] = np.nan
+        out[k, 2] = np.nan
     for j in range(starts.shape[0] - 1):
-        for k in range(starts[j], starts[j + 1]):
-            if k == starts[j + 1] - 1:
-                out[k, 0] = np.nan
-                out[k, 1] = np.nan
-                out[k, 2] = np.nan
-                continue
+        k = starts[j]
+        while k + horizon <= starts[j + 1] - 1:
             p[0] = poses[k, 0]
             p[1] = poses[k, 1]
             p[2] = poses[k, 2]
-            kernel.move(p, wv[k, 0], wv[k, 1], dt)
-            ex = poses[k + 1, 0] - p[0]
-            ey = poses[k + 1, 1] - p[1]
+            for t in range(k, k + horizon):
+                kernel.move(p, wv[t, 0], wv[t, 1], dt)
+            e = k + horizon
+            ex = poses[e, 0] - p[0]
+            ey = poses[e, 1] - p[1]
             c = math.cos(poses[k, 2])
             s = math.sin(poses[k, 2])
             out[k, 0] = c * ex + s * ey
             out[k, 1] = -s * ex + c * ey
-            d = poses[k + 1, 2] - p[2]
+            d = poses[e, 2] - p[2]
             out[k, 2] = math.atan2(math.sin(d), math.cos(d))
+            k += horizon
+
+
+@numba.njit(cache=True)
+def odometry_windows(odo, trk, starts, horizon, distance, heading, out):
+    """Tracker pose k+H minus tracker pose k plus the odometry's increment over the
+    window, de-scaled by (1 + error); frame and windows as :func:`motion_residuals`."""
+    for k in range(out.shape[0]):
+        out[k, 0] = np.nan
+        out[k, 1] = np.nan
+        out[k, 2] = np.nan
+    for j in range(starts.shape[0] - 1):
+        k = starts[j]
+        while k + horizon <= starts[j + 1] - 1:
+            e = k + horizon
+            c = math.cos(odo[k, 2])
+            s = math.sin(odo[k, 2])
+            dx = odo[e, 0] - odo[k, 0]
+            dy = odo[e, 1] - odo[k, 1]
+            bx = (c * dx + s * dy) / (1.0 + distance)
+            by = (-s * dx + c * dy) / (1.0 + distance)
+            dth = odo[e, 2] - odo[k, 2]
+            dth = math.atan2(math.sin(dth), math.cos(dth)) / (1.0 + heading)
+            c = math.cos(trk[k, 2])
+            s = math.sin(trk[k, 2])
+            ex = trk[e, 0] - (trk[k, 0] + c * bx - s * by)
+            ey = trk[e, 1] - (trk[k, 1] + s * bx + c * by)
+            out[k, 0] = c * ex + s * ey
+            out[k, 1] = -s * ex + c * ey
+            d = trk[e, 2] - (trk[k, 2] + dth)
+            out[k, 2] = math.atan2(math.sin(d), math.cos(d))
+            k += horizon
 
 
 @numba.njit(cache=True, parallel=True)
@@ -359,6 +399,25 @@ def predict_sonar(ls: LogSet, fx: np.ndarray, rows: np.ndarray | None = None) ->
     return out
 
 
+def predict_sonar_at(ls: LogSet, fx: np.ndarray, rows: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """As :func:`predict_sonar` on ``rows``, but at the given poses (ring timing: full replay)."""
+    f = fx.copy()
+    f[fx_mod.NOISE_ABS] = f[fx_mod.NOISE_REL] = f[fx_mod.CROSSTALK_P] = 0.0
+    period = f[fx_mod.RING_PERIOD]
+    f[fx_mod.RING_PERIOD] = 0.0
+    rays = kernel.ray_table(ls.bearings, ls.rp, f)
+    if period > ls.robot.control_period_s:
+        full = ls.poses.copy()
+        full[rows] = poses
+        base = np.empty((len(ls.steps), len(ls.bearings)))
+        sense_at_poses(ls.world.arrays, full, ls.steps, rays, ls.rp, f, base)
+        return apply_ring(ls, base, period)[rows]
+    out = np.empty((len(rows), len(ls.bearings)))
+    sense_at_poses(ls.world.arrays, np.ascontiguousarray(poses), np.ascontiguousarray(ls.steps[rows]),
+                   rays, ls.rp, f, out)
+    return out
+
+
 def apply_ring(ls: LogSet, base: np.ndarray, period: float) -> np.ndarray:
     """Readings under ring timing from a full-step replay ``base`` (exactly kernel.sense's rule)."""
     idx = np.empty(base.shape, dtype=np.int64)
@@ -374,28 +433,28 @@ def predict_velocities(ls: LogSet, fx: np.ndarray) -> np.ndarray:
     return out
 
 
-def motion_residual(ls: LogSet, fx: np.ndarray, poses: np.ndarray | None = None) -> np.ndarray:
-    """(N, 3) along / lateral / heading residual of the one-period motion prediction."""
+#: periods over which motion is predicted open loop (choice: 1 s, ten periods)
+HORIZON = 10
+
+
+def motion_residual(ls: LogSet, fx: np.ndarray, poses: np.ndarray | None = None,
+                    horizon: int = HORIZON) -> np.ndarray:
+    """(N, 3) along / lateral / heading residual of the H-period motion prediction
+    (NaN except at window starts)."""
     wv = predict_velocities(ls, fx)
     out = np.empty((len(ls.steps), 3))
-    motion_residuals(ls.poses if poses is None else poses, wv, ls.starts, ls.robot.control_period_s, out)
+    motion_residuals(ls.poses if poses is None else poses, wv, ls.starts, ls.robot.control_period_s,
+                     horizon, out)
     return out
 
 
-def odometry_residual(ls: LogSet, distance: float = 0.0, heading: float = 0.0) -> np.ndarray | None:
-    """Tracker increments minus odometry increments de-scaled by (1 + error): (N, 2)
-    along-track (m) and heading (rad); NaN on the last row of each log.  None without a tracker."""
+def odometry_residual(ls: LogSet, distance: float = 0.0, heading: float = 0.0,
+                      horizon: int = HORIZON) -> np.ndarray | None:
+    """(N, 3) tracker against de-scaled odometry over H-period windows; None without a tracker."""
     if ls.tracker is None:
         return None
-    odo, trk = ls.odometry, ls.tracker
-    d_odo = np.diff(odo, axis=0, append=odo[-1:])
-    d_trk = np.diff(trk, axis=0, append=trk[-1:])
-    a_odo = np.hypot(d_odo[:, 0], d_odo[:, 1])
-    th_mid = trk[:, 2] + 0.5 * _wrap(d_trk[:, 2])
-    a_trk = d_trk[:, 0] * np.cos(th_mid) + d_trk[:, 1] * np.sin(th_mid)
-    out = np.stack([a_trk - a_odo / (1.0 + distance), _wrap(d_trk[:, 2]) - _wrap(d_odo[:, 2]) / (1.0 + heading)], 1)
-    last = ls.starts[1:] - 1
-    out[last] = np.nan
+    out = np.empty((len(ls.steps), 3))
+    odometry_windows(ls.odometry, ls.tracker, ls.starts, horizon, float(distance), float(heading), out)
     return out
 
 
