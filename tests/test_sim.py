@@ -243,3 +243,14 @@ def test_simulator_rejects_bad_settings(corridor):
         Simulator(corridor.world, seed=-1)
     with pytest.raises(ValueError, match="fitness"):
         Simulator(corridor.world, fitness="linear")
+
+
+def test_fitness_seam_caches_programs_without_changing_results(corridor):
+    pop = _random_population(20, 3)
+    sim = Simulator(corridor.world, 3)
+    direct = sim.evaluate_cases(pop)
+    first = sim(pop, 0)
+    again = sim(tree.Population.from_programs(pop.programs()[::-1] + pop.programs()[:3]), 1)
+    assert np.array_equal(first.raw, direct.raw)
+    assert np.array_equal(again.raw, np.concatenate([direct.raw[::-1], direct.raw[:3]]))
+    assert np.array_equal(first.extras["success"], direct.success)

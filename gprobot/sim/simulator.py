@@ -139,14 +139,33 @@ class Simulator:
                 numba.set_num_threads(old)
         return CaseResults(survival, rotation, reason, raw, self.robot.time_limit_s)
 
+    #: results kept for programs seen before (a run re-evaluates its reproduced individuals)
+    CACHE_SIZE = 200_000
+
     def __call__(self, population: tree.Population, generation: int = 0):
-        """The GP engine's batch-fitness seam: raw fitness plus per-individual extras."""
+        """The GP engine's batch-fitness seam: raw fitness plus per-individual extras.
+
+        A program's outcome is a pure function of the program and this
+        simulator's settings (noise is keyed by seed, case, step and sonar, not by
+        generation or individual), so outcomes are cached by program: individuals
+        copied by reproduction are not simulated again.
+        """
         from ..evolve import FitnessResult
-        res = self.evaluate_cases(population)
-        return FitnessResult(raw=res.raw, extras={
-            "survival_s": res.survival_s.mean(axis=1),
-            "success": res.success,
-            "unbalanced_turning": res.unbalanced_turning.mean(axis=1),
+        cache = self.__dict__.setdefault("_cache", {})
+        keys = [population.program(i).tobytes() for i in range(len(population))]
+        todo = sorted({k: i for i, k in reversed(list(enumerate(keys))) if k not in cache}.values())
+        if todo:
+            res = self.evaluate_cases(population.subset(todo))
+            surv, succ, rs = res.survival_s.mean(axis=1), res.success, res.unbalanced_turning.mean(axis=1)
+            if len(cache) + len(todo) > self.CACHE_SIZE:
+                cache.clear()
+            for j, i in enumerate(todo):
+                cache[keys[i]] = (res.raw[j], surv[j], succ[j], rs[j])
+        rows = np.array([cache[k] for k in keys], dtype=np.float64).reshape(len(keys), 4)
+        return FitnessResult(raw=rows[:, 0].copy(), extras={
+            "survival_s": rows[:, 1].copy(),
+            "success": rows[:, 2].astype(bool),
+            "unbalanced_turning": rows[:, 3].copy(),
         })
 
     def trajectory(self, program: Program | str, case: int = 0,
