@@ -157,13 +157,15 @@ def main(argv=None) -> int:
     turns = np.empty(len(pop))
 
     run_population(pop.codes, pop.spans, pop.offsets, sonars[:2], W, frames, saved, turns)   # compile
-    times, nodes = [], 0
+    times, cpu, nodes = [], [], 0
     for _ in range(args.repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         nodes = run_population(pop.codes, pop.spans, pop.offsets, sonars, W, frames, saved, turns)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     t_med = statistics.median(times)
     rate = nodes / t_med
+    cpu_rate = nodes / statistics.median(cpu)
     steps = len(pop) * len(sonars)
     print(f"machine: {machine()}; numba {numba.__version__}, numpy {np.__version__}, "
           f"python {platform.python_version()}; numba threads: {numba.get_num_threads()}; "
@@ -171,10 +173,11 @@ def main(argv=None) -> int:
     print(f"population: {len(pop)} trees (ramped half-and-half 2..6), mean size {pop.sizes().mean():.1f} nodes, "
           f"max {pop.sizes().max()}; mean nodes evaluated per step {nodes / steps:.1f}")
     print()
-    print("| evaluator | sonar vectors/tree | node evals | median time (s) | node evals/s | ns/step |")
-    print("|---|---|---|---|---|---|")
+    print("| evaluator | sonar vectors/tree | node evals | median wall time (s) | node evals/s (wall) "
+          "| node evals per CPU-second | ns/step (wall) |")
+    print("|---|---|---|---|---|---|---|")
     print(f"| gprobot interpreter.execute (njit loop, 1 thread) | {len(sonars)} | {nodes:,} | {t_med:.4f} | "
-          f"{rate / 1e6:,.1f} M | {t_med / steps * 1e9:.1f} |")
+          f"{rate / 1e6:,.1f} M | {cpu_rate / 1e6:,.1f} M | {t_med / steps * 1e9:.1f} |")
 
     if not args.no_deap:
         from deap import gp
@@ -188,21 +191,24 @@ def main(argv=None) -> int:
         ds = sonars[:args.deap_sonars]
         ref_turns = np.empty(len(pop))
         dnodes = run_population(pop.codes, pop.spans, pop.offsets, ds, W, frames, saved, ref_turns)
-        dtimes = []
+        dtimes, dcpu = [], []
         for _ in range(args.repeats):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             dturns = run_deap(routines, robot, ds)
             dtimes.append(time.perf_counter() - t0)
+            dcpu.append(time.process_time() - c0)
         if not np.array_equal(dturns, ref_turns):
             print("ERROR: DEAP and gprobot commands differ", file=sys.stderr)
             return 1
         d_med = statistics.median(dtimes)
         drate = dnodes / d_med
+        dcpu_rate = dnodes / statistics.median(dcpu)
         dsteps = len(pop) * len(ds)
         print(f"| DEAP gp.compile closures (ant.py pattern), per step | {len(ds)} | {dnodes:,} | {d_med:.4f} | "
-              f"{drate / 1e6:,.2f} M | {d_med / dsteps * 1e9:.0f} |")
+              f"{drate / 1e6:,.2f} M | {dcpu_rate / 1e6:,.2f} M | {d_med / dsteps * 1e9:.0f} |")
         print()
-        print(f"ratio gprobot / DEAP: {rate / drate:,.0f}x node evals/s; DEAP gp.compile: {compile_us:.0f} us per tree "
+        print(f"ratio gprobot / DEAP: {rate / drate:,.0f}x node evals/s (wall), {cpu_rate / dcpu_rate:,.0f}x per CPU-second; "
+              f"DEAP gp.compile: {compile_us:.0f} us per tree "
               f"(once per individual, not included above)")
     print(f"all times (s): gprobot {[round(t, 4) for t in times]}")
     return 0
