@@ -146,10 +146,6 @@ def test_program_inside_a_population_runs_as_alone():
 
 
 # --- the compiled interpreter against the reference -------------------------------
-def _prefix(node):
-    return node if isinstance(node, list) else [node]
-
-
 _terminals = st.sampled_from(tree.TERMINALS).map(lambda op: [op])
 
 
