@@ -57,11 +57,13 @@ def main(argv=None) -> int:
             d["world_sha256"] = sim.world.sha256
             row["worlds"][w] = d
         rows.append(row)
+    sens = sensitivity(robot)
     png = args.out / f"{tag}.png"
     plot(rows, trajs, sims, png)
     doc = {"experiment": "paper 4.1 / Figs. 2-5, Fig. 3: hand-built individuals",
            "command": C.command_line(), "seed": args.seed, "quick": args.quick,
-           "time_limit_s": robot.time_limit_s, "individuals": rows, "figure": png.name}
+           "time_limit_s": robot.time_limit_s, "individuals": rows, "figure": png.name,
+           "sensitivity": sens}
     C.write_json(args.out / f"{tag}.json", doc)
     for r in rows:
         s = "; ".join(f"{w}: {sum(x == 'time_limit' for x in r['worlds'][w]['reason'])}/"
@@ -69,6 +71,32 @@ def main(argv=None) -> int:
         print(f"{r['name']:22s} {s}")
     print(f"wrote {png} and {png.with_suffix('.json')}")
     return 0
+
+
+def sensitivity(robot) -> list[dict]:
+    """Why the centring individual's outcome hinges on details the paper does not give.
+
+    The hand-made top layer's distance (MSD 0.70 m, ours, or EDG 0.50 m) and the sonar
+    model (5 rays over each +-15 deg cone, the nominal simulator, or 1 ray on each sonar's
+    axis, where no ray points straight ahead and a board met end-on is invisible): starts
+    survived out of 5 in each environment.
+    """
+    from gprobot.config import SonarConfig
+    from gprobot.sim.simulator import Simulator
+    variants = {"core": C.read_individual("centring_core"),
+                "core + layer FM <= MSD (ours)": C.read_individual("centring"),
+                "core + layer FM <= EDG": "(IFLTE FM EDG TL (IFLTE FR FL TL TR))"}
+    out = []
+    for rays in (5, 1):
+        sims = {w: Simulator(w, cases=5, robot=robot, sonar=SonarConfig(rays=rays), threads=1) for w in WORLDS}
+        for label, prog in variants.items():
+            row = {"individual": label, "program": prog, "sonar_rays": rays}
+            for w, sim in sims.items():
+                d = C.describe_program(sim, prog)
+                row[w] = {"survived_starts": sum(r == "time_limit" for r in d["reason"]),
+                          "survival_s": d["survival_s"], "reason": d["reason"]}
+            out.append(row)
+    return out
 
 
 def plot(rows, trajs, sims, png):
