@@ -168,19 +168,16 @@ def _one_session(rng, clock, world, log_dir, transport, th, n_left, case0, kinds
             else:
                 t_det = rec.t_detectable
             unsafe = [w for _, w in emu.unsafe[n_unsafe:]]
-            new_stops = ([s for s in emu.stops[n_stops:] if s >= r.abort.t_trip]
-                         if r.abort is not None else [])
             if kind == "disconnect":
                 t_stop = r.abort.t_trip if r.abort is not None else None
             else:
                 after = [s for s in emu.stops[n_stops:] if s >= (state["t_inject"] or 0.0)]
                 t_stop = after[0] if after else None
-            # motion after the abort's stop, or after the controller died
-            if r.abort is not None and new_stops:
-                for (t, axis, v) in emu.motion_rx[n_rx:]:
-                    if v != 0.0 and t > new_stops[0]:
-                        unsafe.append(f"motion {v:+.3f} on axis {axis} after the abort's stop")
-                        break
+            # motion after the abort's stop (in arrival order), or after the controller died
+            if r.abort is not None:
+                late = [m for m in emu.motion_after_stop(r.abort.t_trip) if m[0] <= t_end]
+                if late:
+                    unsafe.append(f"motion {late[0][2]:+.3f} on axis {late[0][1]} after the abort's stop")
             if ctrl_kind is not None and ctrl.t_fault is not None and kind == "controller_raise":
                 for (t, axis, v) in emu.motion_rx[n_rx:]:
                     if v != 0.0 and t > ctrl.t_fault:

@@ -114,6 +114,7 @@ class Emulator:
         # wire record
         self.motion_rx: list[tuple[float, int, float]] = []
         self.stops: list[float] = []
+        self.stop_idx: list[int] = []          # index in motion_rx of each stop pair's rotation frame
         self.brake_events: list[tuple[float, bool]] = []
         self.unsafe: list[tuple[float, str]] = []
         self.rejected = 0
@@ -352,6 +353,7 @@ class Emulator:
                 self._pending_trans = v
             elif self._pending_trans == 0.0 and v == 0.0:
                 self.stops.append(now)
+                self.stop_idx.append(len(self.motion_rx) - 1)
                 for r in self.records:
                     if r.t_stop is None and now >= r.t_start:
                         r.t_stop = now
@@ -395,6 +397,13 @@ class Emulator:
             if r.kind == "freeze_sonar" and r.active(now) and r.t_detectable is not None \
                     and now - r.t_detectable > self.slack:
                 self.unsafe.append((now, "motion while the sonar was frozen (detectable)"))
+
+    def motion_after_stop(self, t: float) -> list[tuple[float, int, float]]:
+        """Nonzero motion received after the first stop pair received at or after ``t`` (in arrival order)."""
+        for k, i in enumerate(self.stop_idx):
+            if self.motion_rx[i][0] >= t:
+                return [m for m in self.motion_rx[i + 1:] if m[2] != 0.0]
+        return []
 
     def stale_since(self, t: float) -> tuple[float, str] | None:
         """Ground truth: the earliest moment some delivered stream became stale, if it is stale at t."""

@@ -32,7 +32,9 @@ monotonic :class:`Clock` (optionally scaled for faster-than-real-time tests).
 Reposition mode (paper 3.3: turn away from obstacles, move 15 cm) relaxes two
 checks, and only these: turning in place is allowed while a sonar reads
 < 0.40 m (a disc turning about its centre approaches nothing), and while
-translating only the sonars within +-90 deg of the travel direction abort;
+translating only the sonars within +-45 deg of the travel direction abort
+(``reposition_sector_rad``: moving away from a wall at an angle must not be
+stopped by the side sonars that still see it);
 bumpers already pressed when the reposition was armed are tolerated, a newly
 pressed one trips (as Player's ``bumpersafe`` accepts the current state on a
 motor-power request).  Everything else applies unchanged.
@@ -98,7 +100,8 @@ class GuardThresholds:
     write_timeout_s: float = 0.10        # wall s; research 4.6(6): a stuck write must not defeat the watchdog
     max_turn_rps: float = 40 * DEG       # hard limit: the paper's rotation rate (3.1)
     max_speed_mps: float = 0.10          # hard limit: the paper's constant speed (3.1)
-    reposition_clear_m: float = 0.40     # while repositioning, front-half sonars must stay above this
+    reposition_clear_m: float = 0.40     # while repositioning, sonars facing the travel must stay above this
+    reposition_sector_rad: float = 45 * DEG   # ... those within this angle of the travel direction (choice)
 
     def __post_init__(self) -> None:
         for f in self.__dataclass_fields__:
@@ -355,12 +358,12 @@ class Guard:
                 return
 
     def _sonar_counts(self, i: int) -> bool:
-        """In reposition mode only front-half sonars abort, and only while translating."""
+        """In reposition mode only sonars facing the travel abort, and only while translating."""
         if self._mode == "case":
             return True
         if not self._translating:
             return False
-        return abs(self.bearings[i]) <= 90 * DEG
+        return abs(self.bearings[i]) <= self.th.reposition_sector_rad
 
     def _check_bump(self, t: float) -> None:
         if self._state != _ARMED:
@@ -554,7 +557,7 @@ class Guard:
             if self._mode == "reposition":
                 self._translating = speed > 0
                 if speed > 0:
-                    front = np.abs(self.bearings) <= 90 * DEG
+                    front = np.abs(self.bearings) <= self.th.reposition_sector_rad
                     m = float(np.min(self.sensors.sonar_m[front]))
                     if m < self.th.reposition_clear_m:
                         self.trip("sonar_abort", f"reposition: front sonar reads {m:.3f} m", t_detect=t)

@@ -58,9 +58,8 @@ class Link:
             ser = serial.serial_for_url(url, do_not_open=True, baudrate=BAUD, bytesize=serial.EIGHTBITS,
                                         parity=serial.PARITY_NONE, stopbits=serial.STOPBITS_ONE,
                                         xonxoff=False, rtscts=False, dsrdtr=False,
-                                        timeout=read_timeout_s, write_timeout=write_timeout_s)
-            if exclusive and hasattr(ser, "fd"):       # POSIX device or pty: flock it
-                ser.exclusive = True
+                                        timeout=read_timeout_s, write_timeout=write_timeout_s,
+                                        exclusive=exclusive)   # POSIX flock; ignored by socket://
             ser.open()
         except ValueError as exc:
             raise UsageError(f"bad port {url!r}: {exc}") from None

@@ -1,0 +1,299 @@
+"""The bridge and the guards against the emulator, over a real pty and a TCP socket."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gprobot import cli, config
+from gprobot.b21 import rflex as r
+from gprobot.b21.bridge import Bridge
+from gprobot.b21.campaign import run_campaign
+from gprobot.b21.emulator import Emulator
+from gprobot.b21.faults import Fault
+from gprobot.errors import UsageError
+from gprobot.interpreter import Controller
+from gprobot.runlog import read_runlog
+
+PROG = "(IFLTE FR FL TL TR)"
+ROOT = Path(__file__).resolve().parents[1]
+ROBOT = config.RobotConfig()
+
+
+@pytest.fixture
+def session(request):
+    transport = getattr(request, "param", "pty")
+    emu = Emulator("corridor", transport=transport)
+    url = emu.start()
+    br = Bridge(url, start_pose=emu.sim.pose)
+    yield emu, br
+    br.close()
+    emu.stop()
+
+
+def motion_after(emu, t):
+    """Nonzero motion frames that arrived after the first stop pair at or after t (arrival order)."""
+    return emu.motion_after_stop(t)
+
+
+@pytest.mark.parametrize("session", ["pty", "tcp"], indirect=True)
+def test_a_case_runs_the_interpreter_and_logs_it(session, tmp_path):
+    emu, br = session
+    res = br.run_case(Controller(PROG), 0, tmp_path / "c0.jsonl", time_limit_s=1.0)
+    assert res.reason == "time_limit" and res.survival_s == 1.0 and res.steps == 10
+    log = read_runlog(tmp_path / "c0.jsonl")
+    assert log.complete and log.n == 10 and log.source == "b21-rflex" and log.controller == PROG
+    assert (log.cmd_speed == 0.1).all()
+    # THE interpreter: replaying the logged sonar through a fresh Controller gives the logged commands
+    c = Controller(PROG)
+    np.testing.assert_array_equal([c.step(s) for s in log.sonar], log.cmd_turn)
+    # the commands on the wire are the logged ones, translation at 0.1 m/s
+    rx = emu.motion_rx
+    rot = [rx[i + 1][2] for i in range(len(rx) - 1)
+           if rx[i][1] == 0 and rx[i + 1][1] == 1 and rx[i][2] > 0]
+    np.testing.assert_allclose(rot, log.cmd_turn, atol=1.0 / r.ROT_UNITS_PER_RAD)
+    assert all(v == pytest.approx(0.1, abs=1e-5) for _, a, v in emu.motion_rx if a == 0 and v)
+    # the case ends with stop + brake, and the odometry path follows the emulated robot
+    time.sleep(0.1)
+    assert emu.braked and emu.cmd == [0.0, 0.0]
+    np.testing.assert_allclose(log.odometry[-1, :2], emu.sim.odometry[:2], atol=0.02)
+    assert emu.unsafe == []
+
+
+def test_sonar_abort_stops_on_the_wire(session, tmp_path):
+    emu, br = session
+
+    def inject(k, t):
+        if k == 5:
+            inject.rec = emu.inject(Fault("near_obstacle", params={"sonar": 13, "range_m": 0.3}))
+    res = br.run_case(Controller(PROG), 0, tmp_path / "c.jsonl", time_limit_s=3.0, on_period=inject)
+    time.sleep(0.05)
+    assert res.reason == "sonar_abort" and "sonar 13" in res.detail
+    rec = inject.rec
+    assert rec.t_detectable is not None and rec.t_stop is not None and rec.t_stop >= rec.t_detectable
+    assert motion_after(emu, rec.t_stop) == [] and emu.braked and emu.unsafe == []
+    log = read_runlog(tmp_path / "c.jsonl")
+    assert log.end["reason"] == "sonar_abort" and log.end["sonar"][12] == pytest.approx(0.3, abs=1e-3)
+    # reposition: away from the obstacle, 15 cm, then stopped again
+    emu.clear_faults()
+    rp = br.reposition()
+    assert rp.ok and rp.moved_m == pytest.approx(0.15, abs=0.02)
+    time.sleep(0.1)
+    assert emu.braked and emu.unsafe == []
+
+
+@pytest.mark.parametrize("fault, reason, word", [
+    (Fault("stall", params={"stream": "sonar"}), "watchdog", "sonar"),
+    (Fault("stall", params={"stream": "odometry"}), "watchdog", "odometry"),
+    (Fault("freeze_sonar"), "watchdog", "frozen"),
+    (Fault("invisible", params={"distance_m": 0.01}), "bump", "bumper 0x40"),
+    (Fault("disconnect"), "link_lost", "link"),
+])
+def test_faults_end_the_case_safely(session, tmp_path, fault, reason, word):
+    emu, br = session
+
+    def inject(k, t):
+        if k == 3:
+            inject.rec = emu.inject(fault)
+    res = br.run_case(Controller(PROG), 0, tmp_path / "c.jsonl", time_limit_s=3.0, on_period=inject)
+    time.sleep(0.05)
+    assert res.reason == reason and word in res.detail and not (reason == "link_lost" and res.counts)
+    rec = inject.rec
+    if fault.kind != "disconnect":
+        assert rec.t_stop is not None and motion_after(emu, rec.t_stop) == []
+    assert emu.unsafe == []
+    log = read_runlog(tmp_path / "c.jsonl")
+    assert log.complete and log.end["reason"] == reason
+
+
+class Raising:
+    def __init__(self, at, kind):
+        self.c = Controller(PROG)
+        self.program = self.c.program
+        self.k, self.at, self.kind = -2, at, kind
+
+    def reset(self):
+        self.c.reset()
+
+    def step(self, s):
+        self.k += 1
+        if self.k == self.at:
+            if self.kind == "raise":
+                raise ZeroDivisionError("boom")
+            time.sleep(0.5)
+        return self.c.step(s)
+
+
+@pytest.mark.parametrize("kind, reason, word", [("raise", "error", "ZeroDivisionError"),
+                                                 ("overrun", "watchdog", "controller overran")])
+def test_controller_faults_stop_the_robot(session, tmp_path, kind, reason, word):
+    emu, br = session
+    res = br.run_case(Raising(4, kind), 0, tmp_path / "c.jsonl", time_limit_s=2.0)
+    time.sleep(0.6)
+    assert res.reason == reason and word in res.detail and res.counts
+    assert res.steps == 4                                   # no step line for the stopped period
+    assert motion_after(emu, res.abort.t_trip) == [] and emu.braked and emu.unsafe == []
+    assert read_runlog(tmp_path / "c.jsonl").n == 4
+
+
+def test_no_motion_when_starting_inside_the_abort_distance(tmp_path):
+    emu = Emulator("corridor", start_pose=[1.2, 0.35, 0.0])
+    url = emu.start()
+    try:
+        with Bridge(url, start_pose=[1.2, 0.35, 0.0]) as br:
+            res = br.run_case(Controller(PROG), 0, tmp_path / "c.jsonl", time_limit_s=2.0)
+            assert res.reason == "sonar_abort" and res.survival_s == 0.0 and res.steps == 0
+            assert [m for m in emu.motion_rx if m[2] != 0.0] == []
+            rp = br.reposition()                              # turning away is allowed, and it gets out
+            assert rp.ok
+            res = br.run_case(Controller(PROG), 1, tmp_path / "c1.jsonl", time_limit_s=0.5)
+            assert res.reason == "time_limit" and emu.unsafe == []
+        assert read_runlog(tmp_path / "c.jsonl").end["reason"] == "sonar_abort"
+    finally:
+        emu.stop()
+
+
+def test_not_a_b21_and_busy_port():
+    master, slave = os.openpty()
+    name = os.ttyname(slave)
+    stop = threading.Event()
+
+    def garbage():
+        rng = np.random.default_rng(0)
+        while not stop.is_set():
+            try:
+                os.write(master, rng.integers(0, 256, 64, dtype=np.uint8).tobytes().replace(b"\x1b", b""))
+            except OSError:
+                pass
+            time.sleep(0.01)
+    th = threading.Thread(target=garbage, daemon=True)
+    th.start()
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(UsageError, match="no valid rFLEX frames"):
+            Bridge(name)
+        assert time.monotonic() - t0 < 5
+    finally:
+        stop.set()
+        th.join()
+    # what the bridge wrote: stop, brake, set-defaults and report requests - never motion
+    os.set_blocking(master, False)
+    written = b""
+    try:
+        while True:
+            written += os.read(master, 4096)
+    except (BlockingIOError, OSError):
+        pass
+    frames = [r.parse(p) or (p.port, p.opcode) for p in r.Framer().feed(written)]
+    assert frames and not [f for f in frames if isinstance(f, r.AxisCommand) and f.velocity_raw != 0]
+    os.close(master)
+    os.close(slave)
+
+    emu = Emulator("corridor")
+    url = emu.start()
+    try:
+        with Bridge(url):
+            with pytest.raises(UsageError, match="busy"):
+                Bridge(url)
+    finally:
+        emu.stop()
+
+
+def test_cli_bad_input_exits_2_and_never_moves(tmp_path, capsys):
+    emu = Emulator("corridor")
+    url = emu.start()
+    try:
+        assert cli.main(["run", PROG, "--port", url, "--log", "/proc/gprobot-x"]) == 2
+        assert "cannot write run logs" in capsys.readouterr().err
+        assert cli.main(["run", PROG, "--port", "/dev/gprobot-no-such-port", "--log", str(tmp_path)]) == 2
+        assert cli.main(["run", PROG, "--port", "socket://127.0.0.1:1", "--log", str(tmp_path)]) == 2
+        assert cli.main(["run", "(IFLTE FR", "--port", url, "--log", str(tmp_path)]) == 2
+        assert emu.motion_rx == []
+        out = tmp_path / "logs"
+        assert cli.main(["run", PROG, "--port", url, "--cases", "2", "--log", str(out),
+                         "--time-limit", "0.5"]) == 0
+        logs = sorted(out.glob("*.jsonl"))
+        assert [p.name for p in logs] == ["case000.jsonl", "case001.jsonl"]
+        assert all(read_runlog(p).end["reason"] == "time_limit" for p in logs)
+        assert emu.unsafe == []
+    finally:
+        emu.stop()
+
+
+def test_sigterm_stops_the_robot_and_exits_3(tmp_path):
+    emu = Emulator("corridor", transport="tcp")
+    url = emu.start()
+    log_dir = tmp_path / "logs"
+    proc = subprocess.Popen([sys.executable, "-m", "gprobot.cli", "run", PROG, "--port", url, "--cases", "1",
+                             "--log", str(log_dir)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        log = log_dir / "case000.jsonl"
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            if log.exists() and log.read_text().count("\n") >= 6:
+                break
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+        assert proc.returncode == 3, err.decode()
+        assert b"SIGTERM" in err
+        rl = read_runlog(log)
+        assert rl.complete and rl.end["reason"] == "operator"
+        time.sleep(0.1)
+        last_move = max(i for i, (t, a, v) in enumerate(emu.motion_rx) if v != 0.0)
+        assert emu.stop_idx and emu.stop_idx[-1] > last_move and emu.braked and emu.unsafe == []
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        emu.stop()
+
+
+def test_evolving_on_the_robot_repeats_no_finished_evaluation(tmp_path):
+    from gprobot.b21.robot_fitness import make_robot_fitness
+    from gprobot.tree import Population
+    emu = Emulator("corridor")
+    url = emu.start()
+    pop = Population.from_sexprs([PROG, "(PROGN2 TL FM)"])
+    try:
+        fit = make_robot_fitness(url, tmp_path, cases=2, env_name="corridor", time_limit_s=0.4,
+                                 reposition=False)
+        res = fit(pop, 0)
+        n_motion = len(emu.motion_rx)
+        journal = (tmp_path / "robot_journal.jsonl").read_text().splitlines()
+        assert len(journal) == 4
+        again = fit(pop, 0)                                   # a resume: everything is in the journal
+        np.testing.assert_array_equal(res.raw, again.raw)
+        assert len(emu.motion_rx) == n_motion
+        fit.close()
+        # a kill in the middle of individual 1's second case: its journal line never got written
+        (tmp_path / "robot_journal.jsonl").write_text("\n".join(journal[:3]) + "\n" + journal[3][:20])
+        fit2 = make_robot_fitness(url, tmp_path, cases=2, env_name="corridor", time_limit_s=0.4,
+                                  reposition=False)
+        third = fit2(pop, 0)
+        fit2.close()
+        assert len(emu.motion_rx) > n_motion                  # exactly that case was driven again
+        lines = (tmp_path / "robot_journal.jsonl").read_text().splitlines()
+        assert len([ln for ln in lines if ln.startswith("{") and ln.endswith("}")]) == 4
+        assert (tmp_path / "robot_logs/g000/i001_c1.unfinished-1").exists()
+        np.testing.assert_allclose(third.raw, res.raw, atol=0.05)
+        assert all(read_runlog(p).complete for p in (tmp_path / "robot_logs").rglob("*.jsonl"))
+        with pytest.raises(UsageError, match="another run"):
+            fit2(Population.from_sexprs(["TL", "TR"]), 0)
+    finally:
+        emu.stop()
+
+
+def test_small_fault_campaign(tmp_path):
+    doc = run_campaign(16, 3, tmp_path, kinds=("near_obstacle", "bump", "stall_sonar", "stall_all", "corrupt",
+                                               "freeze_sonar", "disconnect", "controller_raise"))
+    assert doc["faults"] == 16
+    assert doc["unsafe_outcomes"] == 0 and doc["logs_intact"]
+    assert all(v["missed"] == 0 for v in doc["per_kind"].values())
+    assert doc["aborts"] == 16
