@@ -40,19 +40,35 @@ class Diagnosis:
     extra: dict = field(default_factory=dict)
 
 
-def split_runs(ls: replay.LogSet) -> tuple[list, list, str]:
-    """Training and held-out logs: by controller when there are several, else by start pose."""
+def split_runs(ls: replay.LogSet, weight: np.ndarray | None = None) -> tuple[list, list, str]:
+    """Training and held-out logs: whole controllers or whole start poses held out.
+
+    ``weight`` (per log, >= 0): how much gap each log shows under the nominal
+    simulator (data only, no truth).  Among the candidate splits (by
+    controller first, then by start pose) the one that keeps the most of it on
+    *both* sides wins, so that the fit has the gap to learn from and the
+    held-out runs have it to be judged on.
+    """
+    best, best_score = None, -1.0
     for by, key in (("controller", lambda lg: lg.controller),
                     ("start pose", lambda lg: tuple(np.round(lg.start_pose, 3)))):
         groups = sorted({key(lg) for lg in ls.logs}, key=str)
-        if len(groups) >= 2:
-            held_groups = set(groups[2::3]) if len(groups) >= 3 else {groups[-1]}
-            held = [j for j, lg in enumerate(ls.logs) if key(lg) in held_groups]
+        if len(groups) < 2:
+            continue
+        options = [set(groups[2::3]) if len(groups) >= 3 else {groups[-1]}] + [{g} for g in groups]
+        for opt in options:
+            held = [j for j, lg in enumerate(ls.logs) if key(lg) in opt]
             train = [j for j in range(ls.n_logs) if j not in held]
-            return train, held, by
-    raise UsageError(f"{ls.n_logs} usable log(s) with one controller and one start pose: the held-out "
-                     "split needs at least 2 logs that differ in controller or start pose",
-                     hint="record more runs (another start pose or another controller)")
+            if not train or not held:
+                continue
+            score = 0.0 if weight is None else min(weight[train].sum(), weight[held].sum())
+            if score > best_score * 1.05 + 1e-9:
+                best, best_score = (train, held, by), score
+    if best is None:
+        raise UsageError(f"{ls.n_logs} usable log(s) with one controller and one start pose: the held-out "
+                         "split needs at least 2 logs that differ in controller or start pose",
+                         hint="record more runs (another start pose or another controller)")
+    return best
 
 
 def _fit_rows(ls: replay.LogSet, max_rows: int) -> np.ndarray:
@@ -71,33 +87,36 @@ def _motion_sigma(res: np.ndarray, part: str) -> tuple[np.ndarray, np.ndarray]:
     return raw, np.maximum(raw, fit.MIN_SIGMA[part])
 
 
-def _gaussian_part(ls, data_cls, res0, part, train, held, names, rng, bar):
-    """Fit a Gaussian-residual part (motion or odometry).
+def _gaussian_data(ls, data_cls, res0, part, names, rng):
+    """The noise spread of a Gaussian-residual part (motion or odometry), and its data.
 
-    Its noise spread is the smallest robust spread left by any fitted
-    candidate (a systematic effect inflates the nominal residual's spread).
+    The spread is the smallest robust spread left by any candidate fitted to
+    all logs (a systematic effect inflates the nominal residual's spread); it is
+    a nuisance parameter of the noise floor, not a choice of effect.
     """
     raw, sig = _motion_sigma(res0, part)
     data = data_cls(ls, sig)
+    everyone = list(range(ls.n_logs))
     for name in names:
-        f = fit.fit_candidate(data, fit.CANDIDATES[name], train, held, rng=rng)
+        f = fit.fit_candidate(data, fit.CANDIDATES[name], everyone, everyone, rng=rng)
         r2, s2 = _motion_sigma(data.residual(f.effects), part)
         if np.sum(s2 ** 2) < np.sum(sig ** 2):
             raw, sig = r2, s2
     data = data_cls(ls, sig)
     ev0 = data.evaluate(())
-    floor = _per_log_floor(ev0[3], np.minimum(raw, sig), sig)
-    pg = fit.detect(fit.PartGap(part, ev0, floor, list(train), list(held)))
-    if pg.has_gap:
-        pg = fit.explain_part(pg, data, names, rng=rng, progress=bar)
-    return pg, data
+    return data, ev0, _per_log_floor(ev0[3], np.minimum(raw, sig), sig)
+
+
+def _weight(ev0, floor) -> np.ndarray:
+    """Per-log nominal misfit in standard deviations (>= 0)."""
+    return np.maximum(ev0[0] - ev0[1] - floor, 0.0) / np.sqrt(np.maximum(ev0[2], 1e-12))
 
 
 def diagnose(paths: Sequence[str | Path], env: str | None = None, fitness: str = "sqrt", seed: int = 0,
              progress: bool = False, max_fit_rows: int = MAX_FIT_ROWS) -> Diagnosis:
     t0 = time.perf_counter()
     ls = replay.load_logs(paths, env)
-    train, held, split_by = split_runs(ls)
+    split_runs(ls)                      # fewer logs than a split needs: say so before any work
     rng = np.random.default_rng(seed)
     bar = _Bar(progress, len(fit.CANDIDATES) + 6)
     fx0 = fx_mod.pack(())
@@ -106,17 +125,14 @@ def diagnose(paths: Sequence[str | Path], env: str | None = None, fitness: str =
     dres = replay.decision_residual(ls)
     bar(1)
 
-    # actuation and timing
+    # actuation and timing; odometry against the tracker
     mres0 = replay.motion_residual(ls, fx0)
     motion_names = [n for n, c in fit.CANDIDATES.items() if c.part == "motion"]
-    mpg, mdata = _gaussian_part(ls, fit.MotionData, mres0, "motion", train, held, motion_names, rng, bar)
-    bar(1)
-
-    # odometry against the tracker
-    opg = None
+    mdata, mev0, mfloor = _gaussian_data(ls, fit.MotionData, mres0, "motion", motion_names, rng)
     if ls.tracker is not None:
-        ores0 = replay.odometry_residual(ls)
-        opg, odata = _gaussian_part(ls, fit.OdometryData, ores0, "odometry", train, held, ["odometry"], rng, bar)
+        odata, oev0, ofloor = _gaussian_data(ls, fit.OdometryData, replay.odometry_residual(ls), "odometry",
+                                             ["odometry"], rng)
+    bar(1)
 
     # sensing, with a noise floor from the pose noise
     rows = _fit_rows(ls, max_fit_rows)
@@ -131,9 +147,24 @@ def diagnose(paths: Sequence[str | Path], env: str | None = None, fitness: str =
     both = (S_nom >= maxr - 1e-6) & (S_pert >= maxr - 1e-6)
     floor = fit.FloorDensity((S_nom - S_pert)[~both], maxr, fit.MIN_SIGMA["sensing"])
     sdata = fit.SensingData(ls, rows, floor, pert)
-    ev0 = sdata.evaluate(())
-    spg = fit.detect(fit.PartGap("sensing", ev0, np.zeros(ls.n_logs), list(train), list(held)))
+    sev0 = sdata.evaluate(())
+    sfloor = np.zeros(ls.n_logs)
     bar(1)
+
+    # the held-out split, then each part's gap and its explanation
+    weight = _weight(sev0, sfloor) + _weight(mev0, mfloor)
+    if ls.tracker is not None:
+        weight = weight + _weight(oev0, ofloor)
+    train, held, split_by = split_runs(ls, weight)
+    mpg = fit.detect(fit.PartGap("motion", mev0, mfloor, list(train), list(held)))
+    if mpg.has_gap:
+        mpg = fit.explain_part(mpg, mdata, motion_names, rng=rng, progress=bar)
+    opg = None
+    if ls.tracker is not None:
+        opg = fit.detect(fit.PartGap("odometry", oev0, ofloor, list(train), list(held)))
+        if opg.has_gap:
+            opg = fit.explain_part(opg, odata, ["odometry"], rng=rng, progress=bar)
+    spg = fit.detect(fit.PartGap("sensing", sev0, sfloor, list(train), list(held)))
     if spg.has_gap:
         sensing_names = [n for n, c in fit.CANDIDATES.items() if c.part == "sensing"]
         spg = fit.explain_part(spg, sdata, sensing_names, rng=rng, progress=bar)

@@ -448,8 +448,12 @@ def motion_residual(ls: LogSet, fx: np.ndarray, poses: np.ndarray | None = None,
     return out
 
 
+#: odometry drift is a few per cent of the distance: 5 s windows lift it above tracker noise
+ODO_HORIZON = 50
+
+
 def odometry_residual(ls: LogSet, distance: float = 0.0, heading: float = 0.0,
-                      horizon: int = HORIZON) -> np.ndarray | None:
+                      horizon: int = ODO_HORIZON) -> np.ndarray | None:
     """(N, 3) tracker against de-scaled odometry over H-period windows; None without a tracker."""
     if ls.tracker is None:
         return None

@@ -1,0 +1,75 @@
+"""The effect library: specs, the parameter vector, and that each effect changes its stage only."""
+import numpy as np
+import pytest
+
+from gprobot.errors import UsageError
+from gprobot.sim import effects as fx
+from gprobot.sim import kernel
+from gprobot.sim.simulator import Simulator
+
+PROG = "(IFLTE FR FL TL TR)"
+
+
+def test_nominal_is_the_library_with_every_effect_off():
+    assert np.array_equal(fx.pack(()), fx.NOMINAL)
+    assert fx.parse_spec("none") == () and fx.parse_spec("") == ()
+
+
+def test_spec_round_trip_and_composition():
+    e = fx.parse_spec("specular:critical_deg=20,multipath=1;latency:latency_s=0.3")
+    assert e == (fx.SpecularReflection(20.0, 1), fx.CommandLatency(0.3))
+    assert fx.parse_spec(fx.format_spec(e)) == e
+    p = fx.pack(e)
+    assert p[fx.SPECULAR_ANGLE] == pytest.approx(np.radians(20)) and p[fx.LATENCY] == 0.3
+
+
+@pytest.mark.parametrize("bad", ["warp:x=1", "latency:delay=1", "latency:latency_s=abc", "latency:latency_s=9"])
+def test_bad_specs_are_usage_errors(bad):
+    with pytest.raises(UsageError):
+        fx.parse_spec(bad)
+
+
+def test_every_effect_is_documented_with_ranges_and_part():
+    for name, cls in fx.EFFECTS.items():
+        assert cls.__doc__ and "ignature" in cls.__doc__, name   # expected signature documented
+        assert cls.part in ("sensing", "actuation", "odometry")
+        assert cls.ranges
+    assert "crosstalk" not in fx.LIBRARY and len(fx.LIBRARY) == 10
+
+
+@pytest.mark.parametrize("spec, changes", [
+    ("specular:critical_deg=20", "sonar"), ("beam:half_deg=35", "sonar"), ("noise:sigma_m=0.05", "sonar"),
+    ("ring:period_s=0.8", "sonar"), ("blind:min_m=0.58", "sonar"), ("crosstalk:p=0.5", "sonar"),
+    ("latency:latency_s=0.5", "pose"), ("turn_gain:gain=0.7", "pose"), ("speed:scale=0.7", "pose"),
+    ("accel:rot_rps2=0.5", "pose"), ("odometry:distance=0.1,heading=0.1", "odometry")])
+def test_each_effect_changes_what_it_models(spec, changes):
+    nom = Simulator("corridor", cases=1, robot=_short()).trajectory(PROG, 0)
+    alt = Simulator("corridor", cases=1, robot=_short(), effects=spec, seed=3).trajectory(PROG, 0)
+    k = min(len(nom.t), len(alt.t))
+    if changes == "sonar":
+        assert not np.array_equal(nom.sonar[:k], alt.sonar[:k])
+    elif changes == "pose":
+        assert not np.allclose(nom.pose[:k], alt.pose[:k])
+    else:   # odometry drift: the motion itself is untouched
+        assert np.array_equal(nom.pose, alt.pose) and not np.allclose(nom.odometry, alt.odometry)
+
+
+def test_zero_magnitudes_are_bit_identical_to_nominal():
+    off = "latency:latency_s=0;turn_gain:gain=1;speed:scale=1;accel:rot_rps2=0;odometry:distance=0,heading=0;" \
+          "noise:sigma_m=0,rel=0;blind:min_m=0.02"
+    a = Simulator("corridor", cases=1, robot=_short()).trajectory(PROG, 0)
+    b = Simulator("corridor", cases=1, robot=_short(), effects=off).trajectory(PROG, 0)
+    assert np.array_equal(a.pose, b.pose) and np.array_equal(a.sonar, b.sonar)
+
+
+def test_ring_readings_are_stale_copies():
+    t = Simulator("corridor", cases=1, robot=_short(), effects="ring:period_s=1.0").trajectory(PROG, 0)
+    # with a 1 s ring at 10 Hz, each sonar refreshes once in ten periods
+    same = (np.diff(t.sonar, axis=0) == 0).mean()
+    assert same > 0.85
+    assert kernel.latency_steps(fx.pack(fx.parse_spec("latency:latency_s=0.3")), 0.1) == 3
+
+
+def _short():
+    from gprobot.config import RobotConfig
+    return RobotConfig(time_limit_s=30.0)
