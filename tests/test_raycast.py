@@ -161,6 +161,19 @@ def test_thin_board_end_on():
     assert t == pytest.approx(5.5, abs=1e-12)
 
 
+def test_ray_leaving_a_wall_does_not_see_it():
+    """A bounce re-cast from 1e-9 m off the hit point (as the sensing kernel does) misses that wall."""
+    a = make_arrays(np.array([[0.0, 0.0, 3.0, 1.0], [0.0, 5.0, 3.0, 5.0]]))
+    wall = math.atan2(1.0, 3.0)
+    for ang, expect in ((1.3, 1), (1.6, 1), (1.85, 1), (wall + 0.01, -1), (math.pi + wall - 0.01, -1)):
+        hx, hy = 1.5, 0.5                                   # on the first segment (exactly)
+        dx, dy = math.cos(ang), math.sin(ang)               # leaving it, into y > x / 3
+        t, k = rc.cast_ray(a, hx + 1e-9 * dx, hy + 1e-9 * dy, dx, dy, 20.0)
+        assert k == expect
+        t, k = rc.cast_ray(a, hx, hy, dx, dy, 20.0)          # from the wall itself: t = 0
+        assert (t, k) == (0.0, 0) and math.copysign(1.0, t) == 1.0     # +0.0
+
+
 def test_max_t_edge_cases():
     w = load_world("corridor")
     a = w.arrays

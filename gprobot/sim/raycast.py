@@ -16,9 +16,10 @@ Conventions
 Tolerances (explicit, absolute, chosen far above double rounding on metre-scale maps (~1e-15 m)
 and far below anything physical):
 
-* ``EPS_T_M = 1e-9`` m: intersections with ``t >= -EPS_T_M`` count (reported as ``max(t, 0)``),
+* ``EPS_T_M = 1e-10`` m: intersections with ``t >= -EPS_T_M`` count (reported as ``max(t, 0)``),
   so an origin on a wall is a hit at 0; a segment whose line passes within ``EPS_T_M`` of a
-  parallel ray is collinear with it.
+  parallel ray is collinear with it.  A ray re-cast from a hit point must therefore start at
+  least ~1e-9 m along its new direction (a mirror bounce does), or it sees the same wall at 0.
 * ``EPS_S = 1e-10`` (fraction of the segment): the segment parameter may overshoot ``[0, 1]``
   by this much, so a ray through a shared vertex cannot slip between its two segments.
 * ``EPS_PAR = 1e-12``: a segment is parallel to the ray when ``|sin(angle)| < EPS_PAR``
@@ -36,7 +37,7 @@ import math
 import numba
 import numpy as np
 
-EPS_T_M = 1e-9
+EPS_T_M = 1e-10
 EPS_S = 1e-10
 EPS_PAR = 1e-12
 _INF = np.inf
@@ -47,9 +48,9 @@ _INF = np.inf
 #   reference-count updates of the arrays taken from ``arr`` (3 increfs + 3 decrefs per ray,
 #   about 40 % of the time).  Callers compiled with the runtime call them as usual.
 # * ``error_model="numpy"``: no zero-division checks (we never divide by zero).
-# * ``fastmath={"contract", "nsz"}``: fused multiply-adds and no signed-zero care; no NaN/inf
-#   assumptions, which the code relies on (inf = no hit).  Results move by ~1 ulp.
-_FM = {"contract", "nsz"}
+# * ``fastmath={"contract"}``: fused multiply-adds only (results move by ~1 ulp); none of the
+#   NaN/inf/signed-zero assumptions, which the code relies on (inf = no hit, t = +0.0 on a wall).
+_FM = {"contract"}
 _KERNEL = dict(cache=True, nogil=True, _nrt=False, error_model="numpy", fastmath=_FM)
 
 
@@ -65,11 +66,11 @@ def _hit_t(ax, ay, ex, ey, ox, oy, dx, dy):
     s = (wx * dy - wy * dx) * inv                 # position along the segment, 0..1
     t = (wx * ey - wy * ex) * inv
     ok = (s >= -EPS_S) & (s <= 1.0 + EPS_S) & (t >= -EPS_T_M)
-    t = max(t, 0.0)
+    t = t if t > 0.0 else 0.0                     # +0.0, never -0.0
     return t if ok else _INF                      # a select, not a branch: fewer mispredicts
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy", fastmath=_FM)
+@numba.njit(cache=True, nogil=True, inline="always", error_model="numpy", fastmath=_FM)
 def _collinear_t(wx, wy, ex, ey, dx, dy):
     """A segment parallel to the ray: hit only when collinear, at its nearest point with t >= 0."""
     if not abs(wx * dy - wy * dx) <= EPS_T_M:
@@ -171,15 +172,19 @@ def cast_ray(arr, ox, oy, dx, dy, max_t):
         t_max_y = _INF
         t_dy = 0.0
 
+    # unsigned indices: numba then skips its negative-index wrap-around checks (measured +7 %)
     best = _INF
-    best_j = -1
+    best_j = np.uint64(0)
     while True:
-        c = iy * nx + ix
-        for j in range(cs[c], cs[c + 1]):
+        c = np.uint64(iy * nx + ix)
+        j = np.uint64(cs[c])
+        j_end = np.uint64(cs[c + np.uint64(1)])
+        while j < j_end:
             t = _hit_t(cd[j, 0], cd[j, 1], cd[j, 2], cd[j, 3], ox, oy, dx, dy)
             if t < best:
                 best = t
                 best_j = j
+            j += np.uint64(1)
         go_x = t_max_x < t_max_y
         t_exit = t_max_x if go_x else t_max_y
         if best <= t_exit or t_exit >= max_t:
@@ -191,7 +196,7 @@ def cast_ray(arr, ox, oy, dx, dy, max_t):
         t_max_y = t_max_y if go_x else t_max_y + t_dy
         if ix < 0 or ix >= nx or iy < 0 or iy >= ny:
             break
-    if best_j < 0 or best > max_t:
+    if best > max_t:                  # also when nothing was hit (best = inf)
         return max_t, -1
     return best, np.int64(arr.cell_items[best_j])
 

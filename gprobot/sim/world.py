@@ -39,15 +39,15 @@ START_CLEARANCE_M = RobotConfig().radius_m + RobotConfig().abort_range_m
 DEFAULT_SIDES = 16          # circle shorthand -> regular 16-gon (vertices on the circle)
 MAX_SIDES = 256
 
-# Grid: cell edge = clamp(CELL_FACTOR * sqrt(bounds area / segments), CELL_MIN_M, CELL_MAX_M).
-# Each cell stepped costs about as much as 4-5 segment tests (mostly branches the CPU mispredicts),
-# so sparse maps want big cells and dense ones small cells.  Measured (docs/benchmarks.md): the
-# best fixed size was >= 1.0 m on corridor (43 segments; the rule gives 0.97 m) and large (32;
-# 1.5 m), and 0.25-0.5 m on large with 100..400 random boxes (432..1632 segments; the rule gives
-# 0.79..0.41 m, within ~15 % of the best).
+# Grid: cell edge = clamp(CELL_FACTOR * sqrt(free area / segments), CELL_MIN_M, CELL_MAX_M).
+# Each cell stepped costs about as much as 5 segment tests (mostly branches the CPU mispredicts),
+# so sparse maps want big cells and dense ones small cells.  Measured best fixed sizes (one core,
+# docs/benchmarks.md): corridor (43 segments) 0.75 m, large (32) >= 1.0 m, large with 25, 100,
+# 400 random boxes (132, 432, 1632 segments) 0.5, 0.25-0.35, 0.25 m; the rule gives 0.61, 1.5,
+# 0.89, 0.49, 0.25 m, each within ~10 % of the best.
 CELL_MIN_M = 0.25
 CELL_MAX_M = 1.50
-CELL_FACTOR = 2.0
+CELL_FACTOR = 1.25
 # A segment is binned into every cell whose box, grown by this margin, it touches, so that a
 # wall lying on a cell boundary (or crossing a corner) is found from both sides whatever the
 # rounding in the DDA (which is ~1e-14 m).
@@ -204,7 +204,7 @@ def _build(doc: Any, label: str, path: Path, sha: str) -> World:
 
     poses = _poses(doc["start_poses"], label, free)
     segments = _segments(free)
-    arrays = make_arrays(segments, bounds=free.bounds)
+    arrays = make_arrays(segments, bounds=free.bounds, area_m2=free.area)
     grid = Grid(arrays.grid_x0, arrays.grid_y0, arrays.cell_m, arrays.nx, arrays.ny,
                 arrays.cell_start, arrays.cell_items)
     return World(name=name, path=path, sha256=sha, description=description, free_space=free,
@@ -315,19 +315,21 @@ def _segments(free: Polygon) -> np.ndarray:
 
 # ------------------------------------------------------------------ the grid
 
-def auto_cell_m(segments: np.ndarray, bounds: tuple) -> float:
-    """The grid's cell edge for these walls (see CELL_* above)."""
-    area = max((bounds[2] - bounds[0]) * (bounds[3] - bounds[1]), 1e-12)
+def auto_cell_m(segments: np.ndarray, bounds: tuple, area_m2: float | None = None) -> float:
+    """The grid's cell edge for these walls (see CELL_* above); area defaults to the bounds'."""
+    area = area_m2 if area_m2 else (bounds[2] - bounds[0]) * (bounds[3] - bounds[1])
+    area = max(area, 1e-12)
     n = max(len(segments), 1)
     return float(min(max(CELL_FACTOR * math.sqrt(area / n), CELL_MIN_M), CELL_MAX_M))
 
 
 def make_arrays(segments: np.ndarray, bounds: tuple | None = None,
-                cell_m: float | None = None) -> WorldArrays:
+                cell_m: float | None = None, area_m2: float | None = None) -> WorldArrays:
     """Bin wall segments into a uniform grid; works on any segment set (tests, benchmarks).
 
     ``bounds`` defaults to the segments' bounding box; the grid covers it plus one pad so that
-    every segment lies strictly inside.  ``cell_m`` defaults to :func:`auto_cell_m`.
+    every segment lies strictly inside.  ``cell_m`` defaults to :func:`auto_cell_m` (of the free
+    area ``area_m2`` when given, else of the bounds' area).
     """
     segs = np.ascontiguousarray(np.asarray(segments, dtype=np.float64).reshape(-1, 4))
     if len(segs) == 0:
@@ -341,7 +343,7 @@ def make_arrays(segments: np.ndarray, bounds: tuple | None = None,
     bounds = (min(bounds[0], sx.min()), min(bounds[1], sy.min()),
               max(bounds[2], sx.max()), max(bounds[3], sy.max()))
     if cell_m is None:
-        cell_m = auto_cell_m(segs, bounds)
+        cell_m = auto_cell_m(segs, bounds, area_m2)
     cell_m = float(cell_m)
     margin = 1e-6 + 1e-9 * max(abs(v) for v in bounds)
     x0, y0 = float(bounds[0] - margin), float(bounds[1] - margin)
