@@ -97,12 +97,14 @@ def _gaussian_data(ls, data_cls, res0, part, names, rng):
     raw, sig = _motion_sigma(res0, part)
     data = data_cls(ls, sig)
     everyone = list(range(ls.n_logs))
+    best = ()
     for name in names:
         f = fit.fit_candidate(data, fit.CANDIDATES[name], everyone, everyone, rng=rng)
         r2, s2 = _motion_sigma(data.residual(f.effects), part)
         if np.sum(s2 ** 2) < np.sum(sig ** 2):
-            raw, sig = r2, s2
+            raw, sig, best = r2, s2, f.effects
     data = data_cls(ls, sig)
+    data.best_effects = best
     ev0 = data.evaluate(())
     return data, ev0, _per_log_floor(ev0[3], np.minimum(raw, sig), sig)
 
@@ -136,8 +138,10 @@ def diagnose(paths: Sequence[str | Path], env: str | None = None, fitness: str =
 
     # sensing, with a noise floor from the pose noise
     rows = _fit_rows(ls, max_fit_rows)
-    sig_xy = float(np.mean(mdata.sig[:2])) / math.sqrt(2.0)
-    sig_th = float(mdata.sig[2]) / math.sqrt(2.0)
+    # the pose noise, from one-period motion residuals of the best motion model (every step)
+    one = replay.motion_residual(ls, fx_mod.pack(mdata.best_effects), horizon=1)
+    s1 = np.array([fit.robust_sigma(one[:, c]) for c in range(3)]) / math.sqrt(2.0)
+    sig_xy, sig_th = float(np.mean(s1[:2])), float(s1[2])
     if ls.pose_source == "odometry":
         sig_xy = sig_th = 0.0
     S_nom = replay.predict_sonar(ls, fx0, rows)

@@ -49,7 +49,7 @@ TIE = 0.05             # two explanations within this share of each other are a 
 #: item AND this many standard deviations of a correct model's excess (choice, set on
 #: null pseudo-realities: see docs/gap.md)
 GAP_PER_ITEM = {"sensing": 0.004, "motion": 0.02, "odometry": 0.02}
-GAP_Z = 6.0
+GAP_Z = {"sensing": 12.0, "motion": 6.0, "odometry": 6.0}
 MIN_SIGMA = {"sensing": 1e-3, "motion": 2e-4, "odometry": 2e-4}
 BOOTSTRAP = 200
 
@@ -568,7 +568,7 @@ def significant(part: str, gap: float, var: float, items: float) -> bool:
     """A misfit of ``gap`` nats is above the noise floor (per item AND in standard deviations)."""
     if items <= 0:
         return False
-    return gap / items > GAP_PER_ITEM[part] and gap > GAP_Z * math.sqrt(max(var, 1e-12))
+    return gap / items > GAP_PER_ITEM[part] and gap > GAP_Z[part] * math.sqrt(max(var, 1e-12))
 
 
 def detect(pg: PartGap) -> PartGap:

@@ -1,0 +1,271 @@
+"""Blind validation of the gap diagnosis (issue 6, item 7).
+
+Many pseudo-realities are drawn blind - every library effect alone at several
+magnitudes, pairs of effects, a null pseudo-reality, and sonar cross-talk
+(outside the library) - recorded with :func:`gprobot.gap.recorder.record`
+(truth sealed in a separate file), diagnosed from the logs alone, and only
+then scored against the unsealed truth: confusion matrix, top-1 accuracy,
+detectability threshold, magnitude error, false alarms on the null, the share
+of out-of-library cases called *unexplained*, gap closure on held-out runs,
+and (full mode) the transfer test: controllers evolved in the corrected
+simulator against the nominal one, tested in the pseudo-reality.
+
+    python experiments/gap_blind_validation.py            # full (~10 min on 2 cores)
+    python experiments/gap_blind_validation.py --quick    # CI smoke (< 60 s)
+    python experiments/gap_blind_validation.py --seed 3 --out /tmp/gapval
+
+Results: ``OUT/results.json`` and figures in ``OUT`` (default docs/gap/).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from gprobot.gap import closure, diagnosis, recorder, truth  # noqa: E402  (the scorer may read the truth)
+from gprobot.sim import effects as fx  # noqa: E402
+
+PROGS = ["(IFLTE FR FL TL TR)",
+         "(IFLTE FM MSD (IFLTE FR FL TL TR) (IFLTE BR EDG TR (IFLTE FR EDG TL RHALT)))",
+         "(IFLTE FL EDG TR (IFLTE FR EDG TL RHALT))",
+         "(IFLTE BL FL FL TL)"]
+LEVELS = (0.1, 0.5, 0.9)
+
+
+def plan(quick: bool, seed: int) -> list[dict]:
+    """The pseudo-realities: (kind, effects), drawn from seeds the diagnosis never sees."""
+    rng = np.random.default_rng([seed, 99])
+    cases = []
+    lib = list(fx.LIBRARY)
+    singles = ["latency", "specular", "speed"] if quick else lib
+    levels = (0.7,) if quick else LEVELS
+    for name in singles:
+        for lv in levels:
+            cases.append({"kind": "single", "effects": (recorder.draw_effect(name, rng, lv),), "level": lv})
+    n_null, n_pair, n_out = (1, 1, 1) if quick else (8, 8, 5)
+    for i in range(n_null):
+        cases.append({"kind": "null", "effects": recorder.draw_blind(seed * 1000 + i, "null")[1]})
+    for i in range(n_pair):
+        cases.append({"kind": "pair", "effects": recorder.draw_blind(seed * 1000 + 100 + i, "pair")[1]})
+    for i in range(n_out):
+        cases.append({"kind": "outside", "effects": recorder.draw_blind(seed * 1000 + 200 + i, "outside")[1]})
+    return cases
+
+
+def run_case(i: int, case: dict, tmp: Path, runs: int, T: float, seed: int) -> dict:
+    logs = tmp / f"case{i:03d}"
+    sealed = tmp / f"case{i:03d}.truth.json"
+    recorder.record(PROGS, case["effects"], runs, logs, seed=seed * 1000 + i, time_limit_s=T,
+                    truth_path=sealed, truth_extra={"kind": case["kind"], "level": case.get("level")})
+    t = time.perf_counter()
+    doc = diagnosis.diagnose([logs], seed=seed).doc          # the diagnosis sees the logs only
+    dt = time.perf_counter() - t
+    tr = truth.unseal(sealed)                                # ... and only now the scorer looks
+    return {"case": i, "truth": tr, "verdict": doc["verdict"], "effects": doc["effects"],
+            "ambiguous_with": doc["ambiguous_with"], "spec": doc["spec"],
+            "parts": {k: {"has_gap": v["has_gap"], "status": v["status"], "gap_z": v["gap_z"],
+                          "best": None if not v["candidates"] else v["candidates"][0]["effects"]}
+                      for k, v in doc["parts"].items()},
+            "closure": doc["closure"]["levels"], "elapsed_s": dt, "steps": doc["logs"]["steps"]}
+
+
+def top1(r: dict) -> str:
+    if r["effects"]:
+        return r["effects"][0]["name"]
+    gapped = [p for p in r["parts"].values() if p["has_gap"] and p["best"]]
+    if r["verdict"] == "none" or not gapped:
+        return "none"
+    return "unexplained:" + max(gapped, key=lambda p: p["gap_z"])["best"][0]
+
+
+def magnitude_ok(fitted: dict, true: dict) -> dict:
+    out = {}
+    for p, v in fitted["values"].items():
+        t = true.get(p)
+        if t is None:
+            continue
+        u = fitted["uncertainty"][p]
+        rel = abs(v - t) / abs(t) if t != 0 else None
+        out[p] = {"true": t, "fitted": v, "sigma": u, "rel_error": rel,
+                  "within_10pct": rel is not None and rel <= 0.10, "within_2sigma": abs(v - t) <= 2 * u}
+    return out
+
+
+def score(results: list[dict]) -> dict:
+    lib = list(fx.LIBRARY)
+    singles = [r for r in results if r["truth"]["kind"] == "single"]
+    detected = {}
+    for r in singles:
+        name = r["truth"]["effect_list"][0]["name"]
+        detected.setdefault(name, []).append((r["truth"]["level"], r["verdict"] != "none",
+                                              r["truth"]["effect_list"][0]))
+    thresholds = {}
+    for name, rows in detected.items():
+        rows.sort(key=lambda x: x[0])
+        lv = None
+        for k in range(len(rows)):
+            if all(d for _, d, _ in rows[k:]):
+                lv = rows[k][0]
+                break
+        thresholds[name] = None if lv is None else {"level": lv, "magnitude": next(e for l, _, e in rows if l == lv)}
+    above = [r for r in singles if thresholds.get(r["truth"]["effect_list"][0]["name"]) is not None
+             and r["truth"]["level"] >= thresholds[r["truth"]["effect_list"][0]["name"]]["level"]]
+    cols = lib + ["none", "unexplained"]
+    conf = {n: {c: 0 for c in cols} for n in lib}
+    mags = []
+    for r in singles:
+        name = r["truth"]["effect_list"][0]["name"]
+        guess = top1(r)
+        conf[name]["unexplained" if guess.startswith("unexplained") else guess] += 1
+        if guess == name:
+            f = next(e for e in r["effects"] if e["name"] == name)
+            t = dict(r["truth"]["effect_list"][0])
+            mags.append({"effect": name, **{k: v for k, v in magnitude_ok(f, t).items()}})
+    correct_above = [r for r in above if top1(r) == r["truth"]["effect_list"][0]["name"]]
+    pairs = [r for r in results if r["truth"]["kind"] == "pair"]
+    pair_ok = [r for r in pairs if {e["name"] for e in r["truth"]["effect_list"]} <= {e["name"] for e in r["effects"]}]
+    nulls = [r for r in results if r["truth"]["kind"] == "null"]
+    outs = [r for r in results if r["truth"]["kind"] == "outside"]
+    mag_checks = [c for m in mags for k, c in m.items() if k != "effect"]
+    closure_beh = {}
+    for key in ("survival_gap_s", "fitness_gap", "path_distance_m", "sonar_mean_abs_m", "motion_rms_heading_rad",
+                "motion_rms_along_m"):
+        before = [r["closure"][key]["before"] for r in correct_above if key in r["closure"]]
+        after = [r["closure"][key]["after"] for r in correct_above if key in r["closure"]]
+        b, a = float(np.sum(before)) if before else 0.0, float(np.sum(after)) if after else 0.0
+        closure_beh[key] = {"before_sum": b, "after_sum": a, "reduction": None if b <= 1e-12 else 1 - a / b}
+    return {
+        "n_cases": len(results),
+        "detectability_threshold": thresholds,
+        "top1_accuracy_above_threshold": len(correct_above) / len(above) if above else None,
+        "n_above_threshold": len(above),
+        "top1_accuracy_all_singles": sum(top1(r) == r["truth"]["effect_list"][0]["name"] for r in singles) / max(len(singles), 1),
+        "confusion": conf,
+        "pairs_both_named": len(pair_ok) / len(pairs) if pairs else None,
+        "null_false_alarms": sum(r["verdict"] != "none" for r in nulls) / len(nulls) if nulls else None,
+        "outside_called_unexplained": sum(r["verdict"] == "unexplained" for r in outs) / len(outs) if outs else None,
+        "magnitudes": mags,
+        "magnitude_within_10pct_or_2sigma": (sum(c["within_10pct"] or c["within_2sigma"] for c in mag_checks)
+                                             / len(mag_checks)) if mag_checks else None,
+        "magnitude_within_10pct": sum(c["within_10pct"] for c in mag_checks) / len(mag_checks) if mag_checks else None,
+        "closure_heldout_correct_cases": closure_beh,
+        "mean_diagnosis_s": float(np.mean([r["elapsed_s"] for r in results])),
+    }
+
+
+def figures(results: list[dict], sc: dict, out: Path) -> None:
+    from gprobot import plot
+    plt = plot.plt
+    lib = list(fx.LIBRARY)
+    cols = lib + ["none", "unexplained"]
+    m = np.array([[sc["confusion"][r][c] for c in cols] for r in lib])
+    fig, ax = plt.subplots(figsize=(8, 5.5))
+    ax.imshow(m, cmap="Blues")
+    ax.set_xticks(range(len(cols)), cols, rotation=45, ha="right")
+    ax.set_yticks(range(len(lib)), lib)
+    for i in range(len(lib)):
+        for j in range(len(cols)):
+            if m[i, j]:
+                ax.text(j, i, int(m[i, j]), ha="center", va="center")
+    ax.set_xlabel("diagnosed (top-1)")
+    ax.set_ylabel("hidden effect")
+    ax.set_title("Blind validation: confusion of single library effects (all magnitudes)")
+    fig.tight_layout()
+    plot.save(fig, out / "confusion.png")
+    mags = sc["magnitudes"]
+    if mags:
+        fig, ax = plt.subplots(figsize=(5, 5))
+        for mrow in mags:
+            for p, c in mrow.items():
+                if p == "effect" or not c["true"]:
+                    continue
+                ax.errorbar(c["true"] / abs(c["true"]), c["fitted"] / abs(c["true"]), yerr=c["sigma"] / abs(c["true"]),
+                            fmt="o", ms=4, label=f"{mrow['effect']}.{p}")
+        ax.plot([-1.1, 1.1], [-1.1, 1.1], "k-", lw=0.5)
+        ax.fill_between([-1.1, 1.1], [-1.21, 0.99], [-0.99, 1.21], color="0.9")
+        ax.set_xlabel("true magnitude (normalised)")
+        ax.set_ylabel("fitted / |true|  (grey: within 10 %)")
+        ax.legend(fontsize=5, ncol=2)
+        ax.set_title("Fitted against true magnitude")
+        fig.tight_layout()
+        plot.save(fig, out / "magnitudes.png")
+    cl = sc["closure_heldout_correct_cases"]
+    keys = [k for k, v in cl.items() if v["reduction"] is not None]
+    fig, ax = plt.subplots(figsize=(6, 3))
+    ax.bar(keys, [100 * cl[k]["reduction"] for k in keys])
+    ax.axhline(80, color="r", ls="--", lw=0.8, label="target 80 %")
+    ax.set_ylabel("held-out gap reduction (%)")
+    ax.tick_params(axis="x", labelrotation=30)
+    ax.legend(fontsize=7)
+    ax.set_title("How far: gap closed on held-out runs (correctly identified cases)", fontsize=9)
+    fig.tight_layout()
+    plot.save(fig, out / "closure.png")
+
+
+def transfer_cases(results: list[dict], seeds, quick: bool, T: float) -> list:
+    """Evolve in nominal vs corrected (the diagnosis' effects), test in the pseudo-reality."""
+    from gprobot.sim.world import load_world
+    world = load_world("corridor")
+    picks = [r for r in results if r["truth"]["kind"] == "single" and r["verdict"] == "identified"
+             and r["truth"]["effect_list"][0]["name"] in ("latency", "specular", "blind")]
+    picks = sorted(picks, key=lambda r: -r["truth"]["level"])[: (1 if quick else 3)]
+    out = []
+    for r in picks:
+        reality = fx.parse_spec(r["truth"]["effects"])
+        corrected = fx.parse_spec(r["spec"])
+        res = closure.transfer(world, reality, corrected, seeds, population=20 if quick else 30,
+                               generations=3 if quick else 6, cases=3, test_runs=10, time_limit_s=T)
+        out.append({"reality": r["truth"]["effects"], "corrected": r["spec"], **res})
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="CI smoke: a handful of cases, short runs")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=str(ROOT / "docs" / "gap"))
+    ap.add_argument("--no-transfer", action="store_true", help="skip the evolve-and-transfer test")
+    a = ap.parse_args(argv)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    T, runs = (40.0, 2) if a.quick else (120.0, 2)
+    t0 = time.perf_counter()
+    cases = plan(a.quick, a.seed)
+    results = []
+    from tqdm import tqdm
+    with tempfile.TemporaryDirectory() as tmp:
+        for i, c in enumerate(tqdm(cases, desc="pseudo-realities", file=sys.stderr)):
+            results.append(run_case(i, c, Path(tmp), runs, T, a.seed))
+    sc = score(results)
+    if not a.no_transfer:
+        sc["transfer"] = transfer_cases(results, [a.seed + 1] if a.quick else [a.seed + 1, a.seed + 2],
+                                        a.quick, 60.0 if a.quick else 120.0)
+    sc["elapsed_s"] = time.perf_counter() - t0
+    sc["settings"] = {"quick": a.quick, "seed": a.seed, "runs_per_controller": runs, "time_limit_s": T,
+                      "controllers": PROGS, "levels": LEVELS}
+    (out / "results.json").write_text(json.dumps({"score": sc, "cases": results}, indent=1, default=float) + "\n")
+    figures(results, sc, out)
+    keys = ("n_cases", "top1_accuracy_above_threshold", "n_above_threshold", "top1_accuracy_all_singles",
+            "pairs_both_named", "null_false_alarms", "outside_called_unexplained",
+            "magnitude_within_10pct_or_2sigma", "magnitude_within_10pct", "mean_diagnosis_s", "elapsed_s")
+    for k in keys:
+        print(f"{k}: {sc[k]}")
+    print("detectability:", json.dumps({k: (v and v['level']) for k, v in sc["detectability_threshold"].items()}))
+    print("closure:", json.dumps({k: v["reduction"] for k, v in sc["closure_heldout_correct_cases"].items()}))
+    for t in sc.get("transfer", []):
+        print("transfer:", t["reality"], "nominal", t["nominal"]["mean_survived"], "corrected",
+              t["corrected"]["mean_survived"], "of", t["test_runs"])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
