@@ -6,7 +6,7 @@ robot radius from every wall).  Single thread; each figure is the median of --re
 timed with the thread's CPU time (``time.thread_time``) so that other jobs on a shared machine
 do not count against it.
 
-    python benchmarks/bench_raycast.py [--poses 20000] [--repeats 7]
+    python benchmarks/bench_raycast.py [--poses 20000] [--repeats 7] [--sweep]
 
 Also a scaling check: the ``large`` env with 0..400 random 0.1-0.3 m boxes added (4 walls each),
 showing that the grid's cost stays nearly flat while brute force grows with the segment count.
@@ -126,31 +126,47 @@ def cpu_name() -> str:
     return platform.processor() or "unknown"
 
 
+SWEEP_CELLS_M = (0.25, 0.35, 0.5, 0.75, 1.0, 1.5)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--poses", type=int, default=20000)
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--sweep", action="store_true",
+                    help="also time the grid at fixed cell sizes (checks the automatic choice)")
     args = ap.parse_args()
     numba.set_num_threads(1)
     rng = np.random.default_rng(args.seed)
     angles = fan_angles()
     print(f"machine: {cpu_name()}; numba {numba.__version__}; {args.poses} poses x "
-          f"{angles.size} rays, median of {args.repeats}")
-    print(f"{'env':<22}{'segments':>9}{'cell m':>8}{'grid Mrays/s':>14}{'brute Mrays/s':>15}")
+          f"{angles.size} rays, median of {args.repeats}, per thread-CPU-second")
+    cases = []
     for name in ("corridor", "large"):
         w = load_world(name)
-        poses = random_poses(w.free_space, args.poses, rng)
-        g = rays_per_s(w.arrays, poses, angles, False, args.repeats)
-        b = rays_per_s(w.arrays, poses, angles, True, args.repeats)
-        print(f"{name:<22}{w.n_segments:>9}{w.arrays.cell_m:>8.3f}{g / 1e6:>14.1f}{b / 1e6:>15.1f}")
+        cases.append((name, w.arrays, w.free_space, w.n_segments))
     w = load_world("large")
-    for n_boxes in (0, 25, 100, 400):
+    for n_boxes in (25, 100, 400):
         arr, freeb, nseg = with_boxes(w, n_boxes, np.random.default_rng(args.seed + n_boxes))
-        poses = random_poses(freeb, args.poses, rng)
+        cases.append((f"large+{n_boxes} boxes", arr, freeb, nseg))
+    print(f"{'env':<20}{'segments':>9}{'cell m':>8}{'grid Mrays/s':>14}{'brute Mrays/s':>15}")
+    sweeps = []
+    for name, arr, free, nseg in cases:
+        poses = random_poses(free, args.poses, rng)
         g = rays_per_s(arr, poses, angles, False, args.repeats)
-        b = rays_per_s(arr, poses, angles, True, max(1, args.repeats // 2)) if nseg < 2000 else float("nan")
-        print(f"{'large+' + str(n_boxes) + ' boxes':<22}{nseg:>9}{arr.cell_m:>8.3f}{g / 1e6:>14.1f}{b / 1e6:>15.2f}")
+        b = rays_per_s(arr, poses, angles, True, args.repeats if nseg < 200 else max(1, args.repeats // 3))
+        print(f"{name:<20}{nseg:>9}{arr.cell_m:>8.3f}{g / 1e6:>14.1f}{b / 1e6:>15.2f}", flush=True)
+        if args.sweep:
+            row = []
+            for cell in SWEEP_CELLS_M:
+                a2 = make_arrays(arr.segments, bounds=free.bounds, cell_m=cell)
+                row.append(rays_per_s(a2, poses, angles, False, args.repeats) / 1e6)
+            sweeps.append((name, row))
+    if sweeps:
+        print("grid Mrays/s at fixed cell sizes: " + "  ".join(f"{c:>5}" for c in SWEEP_CELLS_M))
+        for name, row in sweeps:
+            print(f"  {name:<31}" + "  ".join(f"{v:>5.1f}" for v in row))
 
 
 if __name__ == "__main__":

@@ -41,13 +41,13 @@ MAX_SIDES = 256
 
 # Grid: cell edge = clamp(CELL_FACTOR * sqrt(free area / segments), CELL_MIN_M, CELL_MAX_M).
 # Each cell stepped costs about as much as 5 segment tests (mostly branches the CPU mispredicts),
-# so sparse maps want big cells and dense ones small cells.  Measured best fixed sizes (one core,
-# docs/benchmarks.md): corridor (43 segments) 0.75 m, large (32) >= 1.0 m, large with 25, 100,
-# 400 random boxes (132, 432, 1632 segments) 0.5, 0.25-0.35, 0.25 m; the rule gives 0.61, 1.5,
-# 0.89, 0.49, 0.25 m, each within ~10 % of the best.
+# so sparse maps want big cells and dense ones small cells.  Measured on one core (sweep in
+# docs/benchmarks.md, "Ray casting"): the rule gives corridor (43 segments) 0.73 m, large (32)
+# 1.5 m, large with 25, 100, 400 random boxes (132, 432, 1632 segments) 1.06, 0.57, 0.30 m, each
+# within ~10 % of the best of the fixed sizes 0.25 ... 1.5 m.
 CELL_MIN_M = 0.25
 CELL_MAX_M = 1.50
-CELL_FACTOR = 1.25
+CELL_FACTOR = 1.5
 # A segment is binned into every cell whose box, grown by this margin, it touches, so that a
 # wall lying on a cell boundary (or crossing a corner) is found from both sides whatever the
 # rounding in the DDA (which is ~1e-14 m).
