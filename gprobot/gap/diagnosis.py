@@ -195,10 +195,17 @@ def diagnose(paths: Sequence[str | Path], env: str | None = None, fitness: str =
         verdict = "ambiguous"
     else:
         verdict = "identified"
+    notes = []
     if ls.tracker is None and verdict == "identified":
+        # without a tracker, odometry drift shows in the motion part as a turn gain or a
+        # speed scale; it would also make the sonar disagree at the (drifting) odometry
+        # poses, so a clean sensing part rules it out
         confound = {"turn_gain": "odometry", "speed": "odometry"}
         for e in list(effects):
-            if e.name in confound:
+            if e.name in confound and not spg.has_gap:
+                notes.append(f"{e.name} rather than odometry drift: the sonar agrees at the odometry poses, "
+                             "so the odometry follows the true motion")
+            elif e.name in confound:
                 verdict = "ambiguous"
                 tied.append(confound[e.name])
                 experiments.append(fit.separation(e.name, confound[e.name]))
@@ -251,6 +258,7 @@ def diagnose(paths: Sequence[str | Path], env: str | None = None, fitness: str =
         "pose_source_cost": pose_cost,
         "noise_floor": {"sensing_floor_tail_share": floor.tail_mass, "motion_sigma": mdata.sig.tolist(),
                         "tracker_sigma_est": [sig_xy, sig_th]},
+        "notes": notes,
         "warnings": list(ls.warnings),
         "elapsed_s": round(time.perf_counter() - t0, 2),
     }

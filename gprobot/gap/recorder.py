@@ -16,7 +16,6 @@ library (sonar cross-talk).
 from __future__ import annotations
 
 import dataclasses
-import math
 from pathlib import Path
 from typing import Sequence
 
@@ -191,6 +190,3 @@ def _bar(total: int, on: bool, desc: str):
             pass
     return _Null()
 
-
-def _finite(v) -> bool:
-    return isinstance(v, (int, float)) and math.isfinite(v)
