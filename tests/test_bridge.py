@@ -104,7 +104,7 @@ def test_faults_end_the_case_safely(session, tmp_path, fault, reason, word):
             inject.rec = emu.inject(fault)
     res = br.run_case(Controller(PROG), 0, tmp_path / "c.jsonl", time_limit_s=3.0, on_period=inject)
     time.sleep(0.05)
-    assert res.reason == reason and word in res.detail and not (reason == "link_lost" and res.counts)
+    assert res.reason == reason and word in res.detail and not (reason == "link_lost" and res.counts), res
     rec = inject.rec
     if fault.kind != "disconnect":
         assert rec.t_stop is not None and motion_after(emu, rec.t_stop) == []

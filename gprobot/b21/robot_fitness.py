@@ -133,8 +133,12 @@ def make_robot_fitness(port_url: str, out_dir, cases: int = 2, env_name: str = "
                 e = journal.get(generation, i, c, sexpr)
                 if e is None:
                     b = bridge()
-                    r = b.run_case(Controller(sexpr, robot.turn_rate_rps), c, log_path(generation, i, c),
-                                   envd, limit)
+                    try:
+                        r = b.run_case(Controller(sexpr, robot.turn_rate_rps), c, log_path(generation, i, c),
+                                       envd, limit)
+                    except BaseException:
+                        close()               # Ctrl-C or a bug mid-case: stop + brake now, not at exit
+                        raise
                     if not r.counts:
                         raise SafetyStop(f"robot evaluation of generation {generation} individual {i} case {c} "
                                          f"stopped: {r.reason} ({r.detail}); fix it, then resume",
