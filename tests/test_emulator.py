@@ -171,3 +171,35 @@ def test_parse_fault():
                       ("bump@1:colour=red", "no parameter")):
         with pytest.raises(UsageError, match=word):
             parse_fault(bad)
+
+
+def test_emulate_command_serves_and_reports(tmp_path):
+    import json
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from gprobot import cli
+    from gprobot.b21.bridge import Bridge
+    from gprobot.interpreter import Controller
+
+    assert cli.main(["emulate", "--fault", "explode@1"]) == 2
+    report = tmp_path / "wire.json"
+    proc = subprocess.Popen([sys.executable, "-m", "gprobot.cli", "emulate", "--tcp", "0", "--report", str(report),
+                             "--fault", "bump@0.5+1"], cwd=Path(__file__).resolve().parents[1],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        url = proc.stdout.readline().strip()
+        assert url.startswith("socket://127.0.0.1:")
+        with Bridge(url, start_pose=[1.2, 0.78, 0.0]) as br:
+            res = br.run_case(Controller("(IFLTE FR FL TL TR)"), 0, None, time_limit_s=3.0)
+        assert res.reason == "bump" and "0x40" in res.detail
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=20)
+        doc = json.loads(report.read_text())
+        assert doc["unsafe"] == [] and doc["faults"][0]["kind"] == "bump"
+        assert doc["faults"][0]["t_stop"] >= doc["faults"][0]["t_detectable"]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
