@@ -130,6 +130,9 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if bar is not None:
             bar.close()
+        close = getattr(fitness, "close", None)     # the robot fitness holds a serial link
+        if callable(close):
+            close()
     wall = time.perf_counter() - t0
     _summary(result, cfg, settings, seed, out_dir, wall)
     return 0
