@@ -95,6 +95,16 @@ def rays_per_s(arr, poses, angles, brute: bool, repeats: int) -> float:
     return poses.shape[0] * angles.shape[0] / float(np.median(times))
 
 
+def walk_per_ray(arr, poses, angles) -> tuple[float, float]:
+    """Mean cells visited and segments tested per ray (raycast.walk_counts)."""
+    th = (poses[:, 2][:, None] + angles[None, :]).ravel()
+    ox = np.repeat(poses[:, 0], angles.size)
+    oy = np.repeat(poses[:, 1], angles.size)
+    c = np.zeros(2, dtype=np.int64)
+    rc.walk_counts(arr, ox, oy, np.cos(th), np.sin(th), MAX_T_M, c)
+    return c[0] / ox.size, c[1] / ox.size
+
+
 def with_boxes(world, n_boxes: int, rng):
     """The world's walls plus n random small boxes inside its free space -> (arrays, free)."""
     free = world.free_space
@@ -150,13 +160,16 @@ def main() -> None:
     for n_boxes in (25, 100, 400):
         arr, freeb, nseg = with_boxes(w, n_boxes, np.random.default_rng(args.seed + n_boxes))
         cases.append((f"large+{n_boxes} boxes", arr, freeb, nseg))
-    print(f"{'env':<20}{'segments':>9}{'cell m':>8}{'grid Mrays/s':>14}{'brute Mrays/s':>15}")
+    print(f"{'env':<20}{'segments':>9}{'cell m':>8}{'cells/ray':>10}{'tests/ray':>10}"
+          f"{'grid Mrays/s':>14}{'brute Mrays/s':>15}")
     sweeps = []
     for name, arr, free, nseg in cases:
         poses = random_poses(free, args.poses, rng)
         g = rays_per_s(arr, poses, angles, False, args.repeats)
         b = rays_per_s(arr, poses, angles, True, args.repeats if nseg < 200 else max(1, args.repeats // 3))
-        print(f"{name:<20}{nseg:>9}{arr.cell_m:>8.3f}{g / 1e6:>14.1f}{b / 1e6:>15.2f}", flush=True)
+        cells, tests = walk_per_ray(arr, poses, angles)
+        print(f"{name:<20}{nseg:>9}{arr.cell_m:>8.3f}{cells:>10.2f}{tests:>10.2f}"
+              f"{g / 1e6:>14.1f}{b / 1e6:>15.2f}", flush=True)
         if args.sweep:
             row = []
             for cell in SWEEP_CELLS_M:

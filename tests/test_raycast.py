@@ -267,6 +267,20 @@ def test_grid_equals_brute_force_any_cell_size(world, cell_m):
     _assert_grid_equals_brute(arr, *random_rays(rng, world.bounds, 5000), 20.0)
 
 
+def test_walk_counts():
+    """One cell: every ray visits it once and tests every segment; a fine grid tests far fewer."""
+    rng = np.random.default_rng(33)
+    segs = synthetic_segments(rng, 30)
+    box = (segs[:, [0, 2]].min(), segs[:, [1, 3]].min(), segs[:, [0, 2]].max(), segs[:, [1, 3]].max())
+    ox, oy, dx, dy = random_rays(rng, box, 400, margin=0.0)     # all inside the grid
+    c = np.zeros(2, dtype=np.int64)
+    rc.walk_counts(make_arrays(segs, cell_m=50.0), ox, oy, dx, dy, 5.0, c)
+    assert c.tolist() == [400, 400 * len(segs)]
+    c[:] = 0
+    rc.walk_counts(make_arrays(segs, cell_m=0.5), ox, oy, dx, dy, 5.0, c)
+    assert c[0] > 400 and c[1] < 400 * len(segs) / 4
+
+
 # ------------------------------------------------------------------ nearest wall, incidence
 
 def test_nearest_wall_matches_shapely(world):

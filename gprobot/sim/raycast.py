@@ -105,6 +105,13 @@ def cast_ray_brute(arr, ox, oy, dx, dy, max_t):
 @numba.njit(**_KERNEL)
 def cast_ray(arr, ox, oy, dx, dy, max_t):
     """Nearest wall along the ray within max_t: ``(t, segment)`` or ``(max_t, -1)``; grid walk."""
+    return _walk(arr, ox, oy, dx, dy, max_t, None)
+
+
+@numba.njit(cache=True, nogil=True, inline="always", error_model="numpy", fastmath=_FM)
+def _walk(arr, ox, oy, dx, dy, max_t, counts):
+    """The grid walk of :func:`cast_ray`; with an int64[2] ``counts``, also adds the cells
+    visited and the segments tested to it (to choose the cell size; ``None`` compiles it out)."""
     cd = arr.cell_segs
     cs = arr.cell_start
     cell = arr.cell_m
@@ -185,6 +192,9 @@ def cast_ray(arr, ox, oy, dx, dy, max_t):
                 best = t
                 best_j = j
             j += np.uint64(1)
+        if counts is not None:
+            counts[0] += 1
+            counts[1] += np.int64(j_end) - np.int64(cs[c])
         go_x = t_max_x < t_max_y
         t_exit = t_max_x if go_x else t_max_y
         if best <= t_exit or t_exit >= max_t:
@@ -281,6 +291,13 @@ def cast_rays_brute(arr, ox, oy, dx, dy, max_t, t_out, seg_out):
         t, k = cast_ray_brute(arr, ox[i], oy[i], dx[i], dy[i], max_t)
         t_out[i] = t
         seg_out[i] = k
+
+
+@numba.njit(**_KERNEL)
+def walk_counts(arr, ox, oy, dx, dy, max_t, counts):
+    """Cast rays as :func:`cast_rays` does, adding cells visited / segments tested to counts[0:2]."""
+    for i in range(ox.shape[0]):
+        _walk(arr, ox[i], oy[i], dx[i], dy[i], max_t, counts)
 
 
 def cast(arr, ox, oy, dx, dy, max_t, brute=False):
