@@ -25,8 +25,11 @@ import numpy as np
 from . import evolve, tree
 from .config import RobotConfig
 
-#: R_s above this in any case marks a circler (survivors' max-over-cases R_s is bimodal:
-#: about 95 % above 0.95, the rest below 0.5, so the counts do not hinge on the value).
+#: R_s above this in any case marks a circler.  R_s is the net turning as a fraction of turning
+#: one way all the time; 0.5 means the robot turned one way at most half its time more than the
+#: other.  Survivors cluster at R_s ~ 1 (about 95 % of random survivors are above 0.95) with a
+#: thin spread below, so the count depends a little on the value: the experiments report the
+#: counts at 0.1 ... 0.9 as well (``docs/results.md``).
 CIRCLING_RS = 0.5
 
 
