@@ -122,6 +122,30 @@ def turning_behaviour(trajectory) -> dict:
 
 
 # --------------------------------------------------------------------------- one GP run
+_CODE_FILES = ("gprobot/sim/*.py", "gprobot/interpreter.py", "gprobot/tree.py", "gprobot/evolve.py",
+               "gprobot/config.py", "envs/*.json")
+_FINGERPRINT: str | None = None
+
+
+def code_fingerprint() -> str:
+    """sha256 (first 16 hex) over the simulator, interpreter, GP engine and env files.
+
+    Computed once per process, right after the simulator is imported, so it names the code
+    a worker actually ran (the files may change while a long full run goes on).
+    """
+    global _FINGERPRINT
+    if _FINGERPRINT is None:
+        import hashlib
+        import gprobot.sim.simulator  # noqa: F401  (import first, then hash what was imported)
+        h = hashlib.sha256()
+        for pattern in _CODE_FILES:
+            for f in sorted(ROOT.glob(pattern)):
+                h.update(f.relative_to(ROOT).as_posix().encode())
+                h.update(f.read_bytes())
+        _FINGERPRINT = h.hexdigest()[:16]
+    return _FINGERPRINT
+
+
 def run_gp_job(job: dict) -> dict:
     """One GP run (picklable job dict -> JSON-able summary); single-threaded simulator.
 
@@ -131,17 +155,19 @@ def run_gp_job(job: dict) -> dict:
     from gprobot.config import GPConfig, RobotConfig
     robot = RobotConfig() if job.get("time_limit_s") is None else RobotConfig(time_limit_s=job["time_limit_s"])
     fit = CaseFitness(job["world"], job["cases"], job["fitness"], robot=robot, threads=1)
+    fingerprint = code_fingerprint()
     cfg = replace(GPConfig(), population=job["population"], generations=job["generations"],
                   fitness=job["fitness"], fitness_cases=job["cases"])
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res = evolve.run(cfg, fit, seed=job["seed"])
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     history = []
     for h in res.history:
         history.append({k: v for k, v in h.items() if k != "best_program"})
     best = describe_program(fit.sim, res.best_program)
     return {
-        "job": job, "seed": job["seed"], "wall_s": wall,
+        "job": job, "seed": job["seed"], "wall_s": wall, "cpu_s": cpu,
+        "code_fingerprint": fingerprint,
         "simulated": fit.simulated, "requested": fit.requested,
         "best_program": res.best_program, "best_generation": res.best_generation,
         "best": best,
@@ -298,7 +324,7 @@ def environment_info() -> dict:
 
 def write_json(path: Path, doc: dict) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
-    doc = {"schema": 1, **doc, "environment": environment_info()}
+    doc = {"schema": 1, **doc, "environment": environment_info(), "code_fingerprint": code_fingerprint()}
     path.write_text(json.dumps(doc, indent=1, default=_json_default) + "\n")
     return path
 

@@ -42,7 +42,7 @@ def sample_job(job: dict) -> dict:
     wall = time.perf_counter() - t0
     b = res.best()
     strict = np.flatnonzero(res.success_strict)
-    return {"seed": job["seed"], "n": res.n, "wall_s": wall,
+    return {"seed": job["seed"], "n": res.n, "wall_s": wall, "code_fingerprint": C.code_fingerprint(),
             "sizes": res.sizes.astype(np.int32), "depths": res.population.depths(),
             "raw": res.raw, "survival_s": res.survival_s.astype(np.float32), "reason": res.reason,
             "rs": res.rs.astype(np.float32),
