@@ -246,6 +246,7 @@ def main(argv=None) -> int:
         for i, c in enumerate(tqdm(cases, desc="pseudo-realities", file=sys.stderr)):
             results.append(run_case(i, c, Path(tmp), runs, T, a.seed))
     sc = score(results)
+    (out / "results.json").write_text(json.dumps({"score": sc, "cases": results}, indent=1, default=float) + "\n")
     if not a.no_transfer:
         sc["transfer"] = transfer_cases(results, [a.seed + 1] if a.quick else [a.seed + 1, a.seed + 2],
                                         a.quick, 60.0 if a.quick else 120.0)

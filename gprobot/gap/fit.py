@@ -264,6 +264,40 @@ class PartData:
         return self.evaluate(effects)
 
 
+def ring_period_hint(ls: replay.LogSet) -> float | None:
+    """The ring period read off the logs: a sonar that did not fire repeats its last
+    reading bit for bit, so the steps where a reading changes are its firings.
+
+    The likelihood of the ring period is a comb of narrow spikes (a period off by
+    a millisecond drifts the firing phase by a period in a few minutes), so a grid
+    alone misses it; this estimate (least squares of firing times against firing
+    count, per sonar) tells the fit where to look.
+    """
+    dt = ls.robot.control_period_s
+    maxr = ls.robot.sonar_limit_m
+    est = []
+    for j in range(ls.n_logs):
+        a, b = ls.starts[j], ls.starts[j + 1]
+        L = ls.sonar[a:b]
+        if len(L) < 30:
+            continue
+        ch = (L[1:] != L[:-1]) & (L[1:] < maxr - 1e-6) & (L[:-1] < maxr - 1e-6)
+        for i in range(L.shape[1]):
+            k = np.flatnonzero(ch[:, i]) + 1
+            if len(k) < 8:
+                continue
+            gaps = np.diff(k)
+            g0 = float(np.median(gaps))
+            if g0 < 1.5:                       # fires every period: no ring timing here
+                continue
+            n = np.concatenate([[0], np.cumsum(np.maximum(np.round(gaps / g0), 1))])
+            slope = np.polyfit(n, k * dt, 1)[0]
+            est.append(slope)
+    if len(est) < 3:
+        return None
+    return float(np.median(est))
+
+
 class SensingData(PartData):
     part = "sensing"
 
@@ -278,6 +312,8 @@ class SensingData(PartData):
         self._cache: dict = {}
         self._full: dict = {}
         self._tables: dict = {}
+        p = ring_period_hint(ls)
+        self.hints = {} if p is None else {"ring": tuple(p + np.arange(-0.03, 0.0305, 0.001))}
 
     def predict(self, fx: np.ndarray) -> np.ndarray:
         f = fx.copy()
@@ -441,11 +477,15 @@ def fit_candidate(data: PartData, cand: Candidate, train: Sequence[int], held: S
                 per_log[g] = data.evaluate(tuple(context) + (cand.effect(v),))[0]
         return pts, shape, per_log
 
-    pts, shape, per_log = losses(cand.coarse)
+    coarse = cand.coarse
+    hint = getattr(data, "hints", {}).get(cand.name)
+    if hint is not None:        # a data-driven estimate: search densely around it too
+        coarse = (tuple(sorted(set(coarse[0]) | set(np.round(hint, 6)))),) + tuple(coarse[1:])
+    pts, shape, per_log = losses(coarse)
     best = int(np.argmin(per_log[:, train].sum(axis=1)))
     centre = pts[best]
     fine, steps = [], {}
-    for p, grid, v in zip(cand.params, cand.coarse, centre):
+    for p, grid, v in zip(cand.params, coarse, centre):
         grid = np.asarray(grid, dtype=float)
         if p in cand.discrete or len(grid) < 2:
             fine.append((v,))

@@ -175,9 +175,12 @@ def motion_residuals(poses, wv, starts, dt, horizon, out):
 
 
 @numba.njit(cache=True)
-def odometry_windows(odo, trk, starts, horizon, distance, heading, out):
-    """Tracker pose k+H minus tracker pose k plus the odometry's increment over the
-    window, de-scaled by (1 + error); frame and windows as :func:`motion_residuals`."""
+def odometry_windows(odo, trk, starts, horizon, dt, distance, heading, out):
+    """Tracker pose k+H against the tracker pose k moved along the odometry's own
+    steps, each de-scaled by (1 + error) (exact inversion of the drift: odometry is
+    the arc integral of the scaled velocities); frame and windows as
+    :func:`motion_residuals`."""
+    p = np.empty(3)
     for k in range(out.shape[0]):
         out[k, 0] = np.nan
         out[k, 1] = np.nan
@@ -185,23 +188,27 @@ def odometry_windows(odo, trk, starts, horizon, distance, heading, out):
     for j in range(starts.shape[0] - 1):
         k = starts[j]
         while k + horizon <= starts[j + 1] - 1:
+            p[0] = trk[k, 0]
+            p[1] = trk[k, 1]
+            p[2] = trk[k, 2]
+            th_sum = 0.0
+            for t in range(k, k + horizon):
+                d = odo[t + 1, 2] - odo[t, 2]
+                d = math.atan2(math.sin(d), math.cos(d))
+                chord = math.hypot(odo[t + 1, 0] - odo[t, 0], odo[t + 1, 1] - odo[t, 1])
+                arc = chord if abs(d) < 1e-9 else chord * (0.5 * d) / math.sin(0.5 * d)
+                w = d / (1.0 + heading) / dt
+                kernel.move(p, w, arc / (1.0 + distance) / dt, dt)
+                th_sum += w * dt
             e = k + horizon
-            c = math.cos(odo[k, 2])
-            s = math.sin(odo[k, 2])
-            dx = odo[e, 0] - odo[k, 0]
-            dy = odo[e, 1] - odo[k, 1]
-            bx = (c * dx + s * dy) / (1.0 + distance)
-            by = (-s * dx + c * dy) / (1.0 + distance)
-            dth = odo[e, 2] - odo[k, 2]
-            dth = math.atan2(math.sin(dth), math.cos(dth)) / (1.0 + heading)
+            ex = trk[e, 0] - p[0]
+            ey = trk[e, 1] - p[1]
             c = math.cos(trk[k, 2])
             s = math.sin(trk[k, 2])
-            ex = trk[e, 0] - (trk[k, 0] + c * bx - s * by)
-            ey = trk[e, 1] - (trk[k, 1] + s * bx + c * by)
             out[k, 0] = c * ex + s * ey
             out[k, 1] = -s * ex + c * ey
-            d = trk[e, 2] - (trk[k, 2] + dth)
-            out[k, 2] = math.atan2(math.sin(d), math.cos(d))
+            r = trk[e, 2] - (trk[k, 2] + th_sum)
+            out[k, 2] = math.atan2(math.sin(r), math.cos(r))
             k += horizon
 
 
@@ -458,7 +465,8 @@ def odometry_residual(ls: LogSet, distance: float = 0.0, heading: float = 0.0,
     if ls.tracker is None:
         return None
     out = np.empty((len(ls.steps), 3))
-    odometry_windows(ls.odometry, ls.tracker, ls.starts, horizon, float(distance), float(heading), out)
+    odometry_windows(ls.odometry, ls.tracker, ls.starts, horizon, ls.robot.control_period_s,
+                     float(distance), float(heading), out)
     return out
 
 
