@@ -122,7 +122,7 @@ def with_boxes(world, n_boxes: int, rng):
         segs.append(np.hstack([c[:-1], c[1:]]))
     allsegs = np.vstack(segs)
     freeb = free.difference(shapely.unary_union(boxes)) if boxes else free
-    return make_arrays(allsegs, bounds=free.bounds, area_m2=freeb.area), freeb, len(allsegs)
+    return make_arrays(allsegs, bounds=free.bounds, free=freeb), freeb, len(allsegs)
 
 
 def cpu_name() -> str:

@@ -39,15 +39,20 @@ START_CLEARANCE_M = RobotConfig().radius_m + RobotConfig().abort_range_m
 DEFAULT_SIDES = 16          # circle shorthand -> regular 16-gon (vertices on the circle)
 MAX_SIDES = 256
 
-# Grid: cell edge = clamp(CELL_FACTOR * sqrt(free area / segments), CELL_MIN_M, CELL_MAX_M).
-# Each cell stepped costs about as much as 5 segment tests (mostly branches the CPU mispredicts),
-# so sparse maps want big cells and dense ones small cells.  Measured on one core (sweep in
-# docs/benchmarks.md, "Ray casting"): the rule gives corridor (43 segments) 0.73 m, large (32)
-# 1.5 m, large with 25, 100, 400 random boxes (132, 432, 1632 segments) 1.06, 0.57, 0.30 m, each
-# within ~10 % of the best of the fixed sizes 0.25 ... 1.5 m.
-CELL_MIN_M = 0.25
-CELL_MAX_M = 1.50
-CELL_FACTOR = 1.5
+# Grid cell size, chosen per map by a cost model, not a formula: for each candidate edge, cast a
+# fixed, deterministic sample of rays (TUNE_ORIGINS points spread over the free space, 24
+# directions each) and count the cells visited and the segments tested (raycast.walk_counts);
+# keep the edge with the least CELL_STEP_COST * cells + tests.  Why: stepping into a cell costs
+# about 3 segment tests (mostly a branch the CPU mispredicts; least-squares fit over 30 measured
+# map x size pairs), and where the walls are (not how many there are) decides the counts.  Fixed
+# formulas of area and segment count missed the corridor's best size by 12 %; the model picks,
+# on corridor, large and large with 25/100/400 random boxes, sizes within 0 / 2 / 4 / 4 / 9 % of
+# the fastest candidate (docs/benchmarks.md, "Ray casting").  Deterministic: the same file
+# always gives the same grid.
+CELL_CANDIDATES_M = (0.25, 0.35, 0.5, 0.75, 1.0, 1.5)
+CELL_STEP_COST = 3.0
+TUNE_ORIGINS = 200
+TUNE_MAX_T_M = 5.267        # the sonar's reach from the centre (spec b21.md)
 # A segment is binned into every cell whose box, grown by this margin, it touches, so that a
 # wall lying on a cell boundary (or crossing a corner) is found from both sides whatever the
 # rounding in the DDA (which is ~1e-14 m).
@@ -204,7 +209,7 @@ def _build(doc: Any, label: str, path: Path, sha: str) -> World:
 
     poses = _poses(doc["start_poses"], label, free)
     segments = _segments(free)
-    arrays = make_arrays(segments, bounds=free.bounds, area_m2=free.area)
+    arrays = make_arrays(segments, bounds=free.bounds, free=free)
     grid = Grid(arrays.grid_x0, arrays.grid_y0, arrays.cell_m, arrays.nx, arrays.ny,
                 arrays.cell_start, arrays.cell_items)
     return World(name=name, path=path, sha256=sha, description=description, free_space=free,
@@ -315,21 +320,49 @@ def _segments(free: Polygon) -> np.ndarray:
 
 # ------------------------------------------------------------------ the grid
 
-def auto_cell_m(segments: np.ndarray, bounds: tuple, area_m2: float | None = None) -> float:
-    """The grid's cell edge for these walls (see CELL_* above); area defaults to the bounds'."""
-    area = area_m2 if area_m2 else (bounds[2] - bounds[0]) * (bounds[3] - bounds[1])
-    area = max(area, 1e-12)
-    n = max(len(segments), 1)
-    return float(min(max(CELL_FACTOR * math.sqrt(area / n), CELL_MIN_M), CELL_MAX_M))
+def tune_origins(segments: np.ndarray, bounds: tuple, free: Polygon | None = None,
+                 n: int = TUNE_ORIGINS) -> np.ndarray:
+    """About n points on a lattice over the free space (or the bounds): the tuning sample."""
+    x0, y0, x1, y1 = bounds
+    area = free.area if free is not None else (x1 - x0) * (y1 - y0)
+    step = math.sqrt(max(area, 1e-9) / n)
+    xs = np.arange(x0 + step / 2, x1, step)
+    ys = np.arange(y0 + step / 2, y1, step)
+    gx, gy = (g.ravel() for g in np.meshgrid(xs, ys))
+    if free is not None:
+        keep = shapely.contains_xy(free, gx, gy)
+        if np.count_nonzero(keep) >= 10:
+            gx, gy = gx[keep], gy[keep]
+    return np.column_stack([gx, gy])
+
+
+def choose_cell_m(segments: np.ndarray, bounds: tuple, origins: np.ndarray) -> tuple[float, dict]:
+    """The candidate cell edge of least modelled cost (see CELL_* above); also all the costs."""
+    from gprobot.sim import raycast       # here: raycast is numba, world is imported lightly
+    n = len(origins)
+    k = np.arange(24)
+    golden = math.pi * (3.0 - math.sqrt(5.0))
+    th = (2.0 * math.pi * k[None, :] / 24 + golden * np.arange(n)[:, None]).ravel()
+    ox = np.repeat(origins[:, 0], 24)
+    oy = np.repeat(origins[:, 1], 24)
+    dx, dy = np.cos(th), np.sin(th)
+    costs = {}
+    for cell in CELL_CANDIDATES_M:
+        arr = _grid_arrays(segments, bounds, cell)
+        c = np.zeros(2, dtype=np.int64)
+        raycast.walk_counts(arr, ox, oy, dx, dy, TUNE_MAX_T_M, c)
+        costs[cell] = (CELL_STEP_COST * c[0] + c[1]) / max(len(ox), 1)
+    best = min(CELL_CANDIDATES_M, key=lambda cm: (costs[cm], cm))
+    return best, costs
 
 
 def make_arrays(segments: np.ndarray, bounds: tuple | None = None,
-                cell_m: float | None = None, area_m2: float | None = None) -> WorldArrays:
+                cell_m: float | None = None, free: Polygon | None = None) -> WorldArrays:
     """Bin wall segments into a uniform grid; works on any segment set (tests, benchmarks).
 
-    ``bounds`` defaults to the segments' bounding box; the grid covers it plus one pad so that
-    every segment lies strictly inside.  ``cell_m`` defaults to :func:`auto_cell_m` (of the free
-    area ``area_m2`` when given, else of the bounds' area).
+    ``bounds`` defaults to the segments' bounding box; the grid covers it plus a 1 um margin so
+    that every segment lies strictly inside.  ``cell_m`` defaults to :func:`choose_cell_m`, tuned
+    on rays from the free space ``free`` when given, else from the whole bounds.
     """
     segs = np.ascontiguousarray(np.asarray(segments, dtype=np.float64).reshape(-1, 4))
     if len(segs) == 0:
@@ -343,8 +376,14 @@ def make_arrays(segments: np.ndarray, bounds: tuple | None = None,
     bounds = (min(bounds[0], sx.min()), min(bounds[1], sy.min()),
               max(bounds[2], sx.max()), max(bounds[3], sy.max()))
     if cell_m is None:
-        cell_m = auto_cell_m(segs, bounds, area_m2)
-    cell_m = float(cell_m)
+        cell_m, _ = choose_cell_m(segs, bounds, tune_origins(segs, bounds, free))
+    return _grid_arrays(segs, bounds, float(cell_m))
+
+
+def _grid_arrays(segs: np.ndarray, bounds: tuple, cell_m: float) -> WorldArrays:
+    """The CSR grid of edge cell_m over bounds (which contain every segment)."""
+    if not (math.isfinite(cell_m) and cell_m > 0):
+        raise ValueError(f"make_arrays: cell_m must be a positive number, got {cell_m!r}")
     margin = 1e-6 + 1e-9 * max(abs(v) for v in bounds)
     x0, y0 = float(bounds[0] - margin), float(bounds[1] - margin)
     nx = max(1, int(math.ceil((bounds[2] + margin - x0) / cell_m)))
