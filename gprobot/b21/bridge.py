@@ -215,15 +215,18 @@ class Bridge:
         k = 0
         self._wake.clear()
         reason, detail, t_end = "time_limit", "", limit
+        reached_limit = False
         while True:
             target = t0 + k * period
             wait = (target - self.clock.now()) / self.clock.scale
             if wait > 0:
                 self._wake.wait(wait)
+            self._wake.clear()              # the guard's state, not the event, says what happened
             if g.tripped or not g.armed:
                 break
             t = self.clock.now() - t0
             if t >= limit:
+                reached_limit = True
                 break
             if on_period is not None:
                 on_period(k, t)
@@ -242,14 +245,21 @@ class Bridge:
                 extra = {"clamped": True} if clamped else {}
                 log.step(snap.t - t0, [None if ne else v for v, ne in zip(snap.sonar, snap.no_echo)],
                          snap.bump, turn_c, speed_c, odometry=snap.odometry, **extra)
-            k += 1
+            # the next period boundary still ahead: a late period is skipped, never caught up in a burst
+            k = max(k + 1, int((self.clock.now() - t0) / period) + 1)
         ab = g.aborts[-1] if len(g.aborts) > n_aborts else None
         if ab is not None:
             reason, detail = ab.reason, ab.detail
             t_end = max(0.0, min(limit, ab.t_detect - t0))
-        else:
+        elif reached_limit:
             g.disarm("end of case")
             t_end = limit
+        else:                               # stopped without an abort record: never call it a survival
+            g.emergency_stop("case loop ended early")
+            reason = "watchdog"
+            detail = "the case loop ended early: " + (g.events[-1][2] if g.events else "unknown")
+            t_end = max(0.0, min(limit, self.clock.now() - t0))
+            g._event("case_ended_early", detail)
         if log is not None:
             extra = {"rotation_sum_rad": rot}
             if ab is not None and math.isfinite(ab.t_stop_sent):

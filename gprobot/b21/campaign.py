@@ -107,6 +107,8 @@ class FaultOutcome:
     reason: str
     unsafe: list
     log_ok: bool
+    case_detail: str = ""
+    log: str = ""
 
 
 def _one_session(rng, clock, world, log_dir, transport, th, n_left, case0, kinds, outcomes, spurious):
@@ -190,7 +192,7 @@ def _one_session(rng, clock, world, log_dir, transport, th, n_left, case0, kinds
             latency = None if (t_det is None or t_stop is None) else t_stop - t_det
             outcomes.append(FaultOutcome(kind, rec.fault.params.__repr__() if rec else "", True,
                                          state["t_inject"], t_det, t_stop, latency, r.abort is not None,
-                                         r.reason, unsafe, log_ok))
+                                         r.reason, unsafe, log_ok, r.detail, str(path)))
             n_left -= 1
             emu.clear_faults()
             if kind == "disconnect" or bridge.link.lost:
@@ -245,4 +247,7 @@ def summarise(outcomes, th: GuardThresholds, robot: config.RobotConfig) -> dict:
     unsafe = [u for o in outcomes for u in o.unsafe]
     return {"faults": len(outcomes), "aborts": sum(o.aborted for o in outcomes),
             "unsafe_outcomes": len(unsafe), "unsafe_examples": unsafe[:5],
-            "logs_intact": all(o.log_ok for o in outcomes), "per_kind": per}
+            "logs_intact": all(o.log_ok for o in outcomes),
+            "missed_examples": [{"kind": o.kind, "reason": o.reason, "detail": o.case_detail, "log": o.log}
+                                for o in outcomes if o.t_detectable is not None and not o.aborted][:20],
+            "per_kind": per}
