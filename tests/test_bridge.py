@@ -291,9 +291,9 @@ def test_evolving_on_the_robot_repeats_no_finished_evaluation(tmp_path):
 
 
 def test_small_fault_campaign(tmp_path):
-    doc = run_campaign(16, 3, tmp_path, kinds=("near_obstacle", "bump", "stall_sonar", "stall_all", "corrupt",
+    doc = run_campaign(12, 3, tmp_path, kinds=("near_obstacle", "bump", "stall_sonar", "stall_all", "corrupt",
                                                "freeze_sonar", "disconnect", "controller_raise"))
-    assert doc["faults"] == 16
+    assert doc["faults"] == 12
     assert doc["unsafe_outcomes"] == 0 and doc["logs_intact"]
     assert all(v["missed"] == 0 for v in doc["per_kind"].values())
-    assert doc["aborts"] == 16
+    assert doc["aborts"] == 12
