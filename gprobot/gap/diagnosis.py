@@ -145,11 +145,18 @@ def diagnose(paths: Sequence[str | Path], env: str | None = None, fitness: str =
     if ls.pose_source == "odometry":
         sig_xy = sig_th = 0.0
     S_nom = replay.predict_sonar(ls, fx0, rows)
-    pert = ls.poses[rows] + rng.normal(size=(len(rows), 3)) * np.array([sig_xy, sig_xy, sig_th])
-    S_pert = replay.predict_sonar_at(ls, fx0, rows, pert)
+    scale = np.array([sig_xy, sig_xy, sig_th])
+    pert = ls.poses[rows] + rng.normal(size=(len(rows), 3)) * scale
+    pert_b = ls.poses[rows] + rng.normal(size=(len(rows), 3)) * scale
     maxr = ls.robot.sonar_limit_m
-    both = (S_nom >= maxr - 1e-6) & (S_pert >= maxr - 1e-6)
-    floor = fit.FloorDensity((S_nom - S_pert)[~both], maxr, fit.MIN_SIGMA["sensing"])
+
+    cls_nom = fit.FloorDensity.range_classes(S_nom, ls.robot.sonar_offset_m)
+
+    def null_residual(P):
+        Sp = replay.predict_sonar_at(ls, fx0, rows, P)
+        both = (S_nom >= maxr - 1e-6) & (Sp >= maxr - 1e-6)
+        return (S_nom - Sp)[~both], cls_nom[~both]
+    floor = fit.FloorDensity.calibrated(null_residual(pert), null_residual(pert_b), maxr)
     sdata = fit.SensingData(ls, rows, floor, pert)
     sev0 = sdata.evaluate(())
     sfloor = np.zeros(ls.n_logs)

@@ -52,6 +52,9 @@ GAP_PER_ITEM = {"sensing": 0.004, "motion": 0.02, "odometry": 0.02}
 GAP_Z = {"sensing": 12.0, "motion": 6.0, "odometry": 6.0}
 MIN_SIGMA = {"sensing": 1e-3, "motion": 2e-4, "odometry": 2e-4}
 BOOTSTRAP = 200
+#: a pair replaces the single best effect when it gains this much more on held-out runs
+PAIR_MIN_NATS = 20.0
+PAIR_MIN_SHARE = 0.02
 
 
 # --- likelihood kernels -----------------------------------------------------------
@@ -121,16 +124,48 @@ class FloorDensity:
     H = 0.0005
     RANGE_EDGES = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0)
 
-    def __init__(self, d: np.ndarray, maxr: float, smooth_m: float):
+    #: smoothing kernels tried (weight, sd in m): the floor is a histogram of a finite
+    #: sample, sparse in its heavy tails, so wider kernels for part of the mass keep an
+    #: unlucky residual in an empty bin from looking like an effect
+    SMOOTHINGS = (((1.0, 0.001),), ((0.8, 0.001), (0.2, 0.005)),
+                  ((0.6, 0.001), (0.3, 0.005), (0.1, 0.02)), ((0.5, 0.002), (0.3, 0.008), (0.2, 0.03)))
+
+    def __init__(self, d: np.ndarray, cls: np.ndarray, maxr: float, smooth_m):
+        """``d``: null residuals; ``cls``: their range class (:meth:`classes` of the
+        prediction): the residual of a far wall is wider than that of a near one."""
         self.maxr = maxr
         self.smooth_m = smooth_m
         nb = int(round(2 * self.R_MAX / self.H))
+        nc = len(self.RANGE_EDGES) - 1
         self.x = -self.R_MAX + (np.arange(nb) + 0.5) * self.H
+        kernels = ((1.0, float(smooth_m)),) if np.isscalar(smooth_m) else tuple(smooth_m)
         inside = np.abs(d) < self.R_MAX
-        hist = np.bincount(np.clip(((d[inside] + self.R_MAX) / self.H).astype(int), 0, nb - 1), minlength=nb)
+        b = np.clip(((d + self.R_MAX) / self.H).astype(int), 0, nb - 1)
+        pool = np.bincount(b[inside], minlength=nb) / max(len(d), 1)
+        self.base = np.empty((nc, nb))
+        for c in range(nc):
+            mine = cls == c
+            n = int(mine.sum())
+            own = np.bincount(b[inside & mine], minlength=nb) / max(n, 1)
+            m = (n * own + 50.0 * pool) / (n + 50.0)      # sparse classes lean on the pooled floor
+            self.base[c] = sum(w * _convolve(m, sd, self.H) for w, sd in kernels)
         self.tail_mass = float((~inside).sum() / max(len(d), 1))
-        m = hist / max(len(d), 1)
-        self.base = _convolve(m, smooth_m, self.H)          # probability mass per bin
+
+    @classmethod
+    def calibrated(cls, a: tuple, b: tuple, maxr: float) -> "FloorDensity":
+        """Choose the smoothing on a second null sample (built from ``a``, scored on
+        ``b``; each a pair (residuals, classes)), then build the floor from both."""
+        best, best_nll = None, np.inf
+        for sm in cls.SMOOTHINGS:
+            f = cls(a[0], a[1], maxr, sm)
+            dens, tail, _, _ = f.tables(0.0, 0.0)
+            d, c = b
+            inside = np.abs(d) < cls.R_MAX
+            k = np.clip(((d[inside] + cls.R_MAX) / cls.H).astype(int), 0, dens.shape[1] - 1)
+            nll = -np.log(dens[c[inside], k]).sum() - np.log(tail[c[~inside]]).sum()
+            if nll < best_nll:
+                best, best_nll = sm, nll
+        return cls(np.concatenate([a[0], b[0]]), np.concatenate([a[1], b[1]]), maxr, best)
 
     def tables(self, sig_a: float, sig_r: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(density per class and bin, tail density per class, entropy per class, variance per class)."""
@@ -143,7 +178,7 @@ class FloorDensity:
         width_out = 2.0 * (self.maxr - self.R_MAX)
         for c in range(nc):
             sd = sig_a + sig_r * mids[c]
-            m = _convolve(self.base, sd, self.H) if sd > 0 else self.base
+            m = _convolve(self.base[c], sd, self.H) if sd > 0 else self.base[c]
             t = max(1.0 - m.sum(), 0.0)                      # floor tail + noise leaking out
             f = (1 - PI_OUT) * m / self.H + PI_OUT / (2 * self.maxr)
             ft = (1 - PI_OUT) * t / width_out + PI_OUT / (2 * self.maxr)
@@ -155,8 +190,13 @@ class FloorDensity:
             var[c] = (pm * lf ** 2).sum() + pt * lt ** 2 - ent[c] ** 2
         return dens, tail, ent, var
 
+    @classmethod
+    def range_classes(cls, S: np.ndarray, offset: float) -> np.ndarray:
+        """Range class of each prediction (transducer range, ``RANGE_EDGES``)."""
+        return (np.digitize(S - offset, cls.RANGE_EDGES[1:-1])).astype(np.int64)
+
     def classes(self, S: np.ndarray, offset: float) -> np.ndarray:
-        return (np.digitize(S - offset, self.RANGE_EDGES[1:-1])).astype(np.int64)
+        return self.range_classes(S, offset)
 
 
 def _convolve(m: np.ndarray, sd: float, h: float) -> np.ndarray:
@@ -353,7 +393,8 @@ class SensingData(PartData):
         Sp = replay.predict_sonar_at(self.ls, f, self.rows, self.pert)
         maxr = self.ls.robot.sonar_limit_m
         both = (S >= maxr - 1e-6) & (Sp >= maxr - 1e-6)
-        own = SensingData(self.ls, self.rows, FloorDensity((S - Sp)[~both], maxr, self.floor.smooth_m))
+        c = self.floor.classes(S, self.ls.robot.sonar_offset_m)
+        own = SensingData(self.ls, self.rows, FloorDensity((S - Sp)[~both], c[~both], maxr, self.floor.smooth_m))
         return own.evaluate_prediction(S, fx[fx_mod.NOISE_ABS], fx[fx_mod.NOISE_REL])
 
     def evaluate_prediction(self, S, sig_a=0.0, sig_r=0.0, L=None, log_of=None):
@@ -638,6 +679,16 @@ def explain_part(pg: PartGap, data: PartData, candidates: Sequence[str], rng=Non
         gain = nom_h - best.nll(held)
         pg.tied = [f for f in fits[1:] if _explains(pg, f) and f.nll(held) - best.nll(held) < TIE * gain]
         pg.status = "ambiguous" if pg.tied else "identified"
+        if not pg.tied:
+            # a second effect hiding under the first: forward selection on held-out runs
+            for other in [f for f in fits[1:3] if f.nll_gain_heldout > PAIR_MIN_SHARE * gain]:
+                p = fit_pair(data, best, other, train, held, rng=rng)
+                _score(pg, p, nom_h)
+                pg.fits.append(p)
+                if best.nll(held) - p.nll(held) > max(PAIR_MIN_NATS, PAIR_MIN_SHARE * gain) \
+                        and p.nll(train) < best.nll(train) and (pg.explanation is best or
+                                                                 p.nll(held) < pg.explanation.nll(held)):
+                    pg.explanation = p
         return pg
     pairs = []
     top = fits[:3]
