@@ -43,8 +43,10 @@ MAX_SIDES = 256
 # fixed, deterministic sample of rays (TUNE_ORIGINS points spread over the free space, 24
 # directions each) and count the cells visited and the segments tested (raycast.walk_counts);
 # keep the edge with the least CELL_STEP_COST * cells + tests.  Why: stepping into a cell costs
-# about 3 segment tests (mostly a branch the CPU mispredicts; least-squares fit over 30 measured
-# map x size pairs), and where the walls are (not how many there are) decides the counts.  Fixed
+# a few segment tests (mostly a branch the CPU mispredicts), and where the walls are, not how many
+# there are, decides the counts.  The weight 3 is a ranking fit: over 30 measured map x size pairs
+# (5 maps x 6 sizes), weights 3-3.5 pick the fastest or a near-fastest size on every map, while a
+# least-squares fit of time on the two counts is poor (each map has its own offset).  Fixed
 # formulas of area and segment count missed the corridor's best size by 12 %; the model picks,
 # on corridor, large and large with 25/100/400 random boxes, sizes within 0 / 2 / 4 / 4 / 9 % of
 # the fastest candidate (docs/benchmarks.md, "Ray casting").  Deterministic: the same file
@@ -364,7 +366,8 @@ def make_arrays(segments: np.ndarray, bounds: tuple | None = None,
     that every segment lies strictly inside.  ``cell_m`` defaults to :func:`choose_cell_m`, tuned
     on rays from the free space ``free`` when given, else from the whole bounds.
     """
-    segs = np.ascontiguousarray(np.asarray(segments, dtype=np.float64).reshape(-1, 4))
+    # a private copy: it is made read-only below, and the caller's array must not be
+    segs = np.array(segments, dtype=np.float64, order="C", copy=True).reshape(-1, 4)
     if len(segs) == 0:
         raise ValueError("make_arrays: no segments")
     if not np.all(np.isfinite(segs)):
