@@ -350,5 +350,7 @@ def command_line() -> str:
 
 def read_individual(name: str) -> str:
     """An s-expression file of experiments/individuals/ (comments start with ';')."""
+    from gprobot import tree
     text = (INDIVIDUALS / f"{name}.sexpr").read_text()
-    return " ".join(line.split(";", 1)[0] for line in text.splitlines()).strip()
+    code = " ".join(line.split(";", 1)[0] for line in text.splitlines())
+    return tree.to_sexpr(tree.parse(code))          # canonical one-line form
