@@ -43,18 +43,19 @@ def cpu_name() -> str:
 
 
 def real_time_factor(env: str, program: str, repeats: int) -> tuple[float, float]:
+    """(RTF per wall second, RTF per CPU second) on one thread, medians of ``repeats``."""
     numba.set_num_threads(1)
     sim = Simulator(env, cases=3, threads=1)
     pop = tree.Population.from_sexprs([program] * 4)
     res = sim.evaluate_cases(pop)          # compile / warm
     simulated = float(res.survival_s.sum())
-    walls = []
+    walls, cpus = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         sim.evaluate_cases(pop)
         walls.append(time.perf_counter() - t0)
-    wall = statistics.median(walls)
-    return simulated / wall, simulated / 0.1 / wall
+        cpus.append(time.process_time() - c0)
+    return simulated / statistics.median(walls), simulated / statistics.median(cpus)
 
 
 def evolve_once(seed: int) -> float:
@@ -72,9 +73,9 @@ def main() -> None:
     args = ap.parse_args()
     print(f"machine: {cpu_name()}, {os.cpu_count()} cores; load average {os.getloadavg()}")
     for env in ("corridor", "large"):
-        rtf, steps = real_time_factor(env, FOLLOWER, args.repeats)
-        print(f"real-time factor, {env:8s}: {rtf:10.0f} simulated s per wall s per core "
-              f"({steps:.0f} control steps/s)")
+        rtf_wall, rtf_cpu = real_time_factor(env, FOLLOWER, args.repeats)
+        print(f"real-time factor, {env:8s}: {rtf_cpu:8.0f} simulated s per CPU second "
+              f"({rtf_cpu * 10:.0f} control steps/s); {rtf_wall:8.0f} per wall second")
     if args.evolve_runs:
         numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
         walls = [evolve_once(seed) for seed in range(1, args.evolve_runs + 1)]
