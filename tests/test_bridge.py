@@ -297,3 +297,17 @@ def test_small_fault_campaign(tmp_path):
     assert doc["unsafe_outcomes"] == 0 and doc["logs_intact"]
     assert all(v["missed"] == 0 for v in doc["per_kind"].values())
     assert doc["aborts"] == 12
+
+
+def test_spy_url_traces_a_session(tmp_path):
+    emu = Emulator("corridor")
+    url = emu.start()
+    trace = tmp_path / "trace.txt"
+    try:
+        with Bridge(f"spy://{url}?file={trace}", start_pose=emu.sim.pose) as br:
+            res = br.run_case(Controller(PROG), 0, None, time_limit_s=0.3)
+        assert res.reason == "time_limit"
+        text = trace.read_text()
+        assert "TX" in text and "RX" in text and "1B 02 02 00 07 0E" in text.upper()
+    finally:
+        emu.stop()

@@ -7,10 +7,12 @@ no flow control, exclusive access (POSIX ``flock``), a read timeout and a
 write timeout (research 1.1, 3.1, 4.6).
 
 The read and write timeouts are wall-clock I/O bounds and are not scaled by
-the clock's time scale.  Note that pyserial 3.5's POSIX ``write`` raises
-``Write timeout`` when the deadline has passed even after ``os.write`` wrote
+the clock's time scale.  pyserial 3.5's POSIX ``write`` raises ``Write
+timeout`` when its deadline has passed even after ``os.write`` wrote
 everything (serialposix.py ``write``), so a process starved for longer than
-``write_timeout_s`` reads as a lost link: a safe false alarm.
+the timeout read as a lost link; for ports with a file descriptor (devices,
+ptys; not ``spy://``, which traces in its ``write``) :meth:`Link.write` therefore runs its own deadline
+loop on the fd and times out only when the line really does not take the bytes.
 
 The reader thread feeds the bytes through :class:`rflex.Framer` and hands each
 packet with its receive time to ``on_packet``; a growth of the framer's error
@@ -24,7 +26,10 @@ Raises: :class:`gprobot.errors.UsageError` when the port cannot be opened
 """
 from __future__ import annotations
 
+import os
+import select
 import threading
+import time
 from typing import Callable
 
 import serial
@@ -54,6 +59,7 @@ class Link:
         self.bytes_in = 0
         self.bytes_out = 0
         self.callback_errors = 0
+        self._write_timeout_s = write_timeout_s
         try:
             ser = serial.serial_for_url(url, do_not_open=True, baudrate=BAUD, bytesize=serial.EIGHTBITS,
                                         parity=serial.PARITY_NONE, stopbits=serial.STOPBITS_ONE,
@@ -69,6 +75,8 @@ class Link:
                 raise UsageError(f"port {url} is busy (another process holds it)") from None
             raise UsageError(f"cannot open port {url}: {msg}") from None
         self.serial = ser
+        # a plain POSIX port (not spy://, whose write() does the tracing): our own write loop
+        self._plain_posix = type(ser).__module__ == "serial.serialposix"
         self._thread = threading.Thread(target=self._read_loop, name="b21-link-reader", daemon=True)
 
     def start(self) -> None:
@@ -106,11 +114,13 @@ class Link:
             self._on_lost(err, self.clock.now())
 
     def write(self, data: bytes) -> None:
+        """Write all of ``data`` within ``write_timeout_s`` or raise :class:`LinkError`."""
         if self._lost:
             raise LinkError("link is lost")
         with self._wlock:
             try:
-                n = self.serial.write(data)
+                fd = getattr(self.serial, "fd", None) if self._plain_posix else None
+                n = self._write_fd(fd, data) if isinstance(fd, int) else self.serial.write(data)
                 self.bytes_out += len(data)
             except Exception as exc:  # noqa: BLE001
                 self._lost = True
@@ -118,6 +128,23 @@ class Link:
         if n is not None and n != len(data):
             self._lost = True
             raise LinkError(f"short write to {self.url}: {n} of {len(data)} bytes")
+
+    def _write_fd(self, fd: int, data: bytes) -> int:
+        # our own deadline loop on the (non-blocking) POSIX fd: unlike pyserial 3.5 it never
+        # reports a timeout for bytes that were all written
+        deadline = time.monotonic() + self._write_timeout_s
+        view = memoryview(data)
+        while view:
+            try:
+                view = view[os.write(fd, view):]
+                continue
+            except (BlockingIOError, InterruptedError):
+                pass
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise serial.SerialTimeoutException("Write timeout (the line does not take the bytes)")
+            select.select([], [fd], [], left)
+        return len(data)
 
     def close(self) -> None:
         """Stop the reader, then close the port; safe to call twice."""
