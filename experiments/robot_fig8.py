@@ -41,6 +41,7 @@ def main(argv=None) -> int:
     ap.add_argument("--time-scale", type=float, default=1.0,
                     help="emulation speed (default real time; faster makes spurious link aborts likely on a busy machine)")
     ap.add_argument("--out", default=str(ROOT / "figures" / "robot_fig8"))
+    ap.add_argument("--no-run", action="store_true", help="redraw from the JSON and run logs of the last run")
     args = ap.parse_args(argv)
     sys.setswitchinterval(0.0005)
 
@@ -62,6 +63,9 @@ def main(argv=None) -> int:
     limit = args.time_limit or (15.0 if args.quick else 300.0)
     out = Path(args.out)
     logs = out.parent / "runs" / out.name
+    if args.no_run:
+        old = json.loads(out.with_suffix(".json").read_text())
+        return _plot(plt, world, logs, old["tests"], old["time_limit_s"], prog, out, old, read_runlog)
     if logs.exists():
         shutil.rmtree(logs)
     logs.mkdir(parents=True)
@@ -84,7 +88,18 @@ def main(argv=None) -> int:
                      "unsafe": len(emu.unsafe), "log": str((logs / f"test{k:02d}.jsonl").relative_to(ROOT))
                      if logs.is_relative_to(ROOT) else str(logs / f"test{k:02d}.jsonl")})
 
-    fig, ax = plt.subplots(figsize=(9, 3.4))
+    survived = sum(r["reason"] == "time_limit" for r in runs)
+    doc = {"schema": 1, "figure": "robot_fig8", "program": prog.sexpr, "environment": world.name,
+           "time_limit_s": limit, "time_scale": args.time_scale, "seed": args.seed, "effects": args.effects,
+           "survived": survived, "tests": runs,
+           "command": " ".join(["python", "experiments/robot_fig8.py"] + (argv or sys.argv[1:]))}
+    _plot(plt, world, logs, runs, limit, prog, out, doc, read_runlog)
+    print(f"{survived}/{args.tests} survived {limit:g} s -> {out.with_suffix('.png')}")
+    return 0
+
+
+def _plot(plt, world, logs, runs, limit, prog, out, doc, read_runlog) -> int:
+    fig, ax = plt.subplots(figsize=(9, 3.6))
     xs, ys = world.free_space.exterior.xy
     ax.plot(xs, ys, color="k", lw=1.2)
     for hole in world.free_space.interiors:
@@ -102,18 +117,12 @@ def main(argv=None) -> int:
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     survived = sum(r["reason"] == "time_limit" for r in runs)
-    ax.set_title(f"{args.tests} emulated B21r tests, odometry paths: {survived} of {args.tests} survived "
-                 f"{limit:g} s\n{prog.sexpr[:90]}", fontsize=9)
-    ax.legend(fontsize=6, ncol=5, loc="upper center", bbox_to_anchor=(0.5, -0.2))
-    fig.tight_layout()
+    ax.set_title(f"{len(runs)} emulated B21r tests, odometry paths (o start, x stop): {survived} of {len(runs)} "
+                 f"survived {limit:g} s\n{prog.sexpr[:90]}", fontsize=9)
+    ax.legend(fontsize=6, ncol=5, loc="upper center", bbox_to_anchor=(0.5, -0.22))
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out.with_suffix(".png"), dpi=150)
-    doc = {"schema": 1, "figure": "robot_fig8", "program": prog.sexpr, "environment": world.name,
-           "time_limit_s": limit, "time_scale": args.time_scale, "seed": args.seed, "effects": args.effects,
-           "survived": survived, "tests": runs,
-           "command": " ".join(["python", "experiments/robot_fig8.py"] + (argv or sys.argv[1:]))}
+    fig.savefig(out.with_suffix(".png"), dpi=150, bbox_inches="tight")
     out.with_suffix(".json").write_text(json.dumps(doc, indent=1) + "\n")
-    print(f"{survived}/{args.tests} survived {limit:g} s -> {out.with_suffix('.png')}")
     return 0
 
 
