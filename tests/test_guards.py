@@ -281,10 +281,23 @@ def test_frozen_values_while_standing_still_are_fine(rig):
     g, clock, wire = rig
     feed(g, clock)
     g.arm()
-    for k in range(10):
+    for k in range(20):
         clock.t += 0.1
         feed(g, clock)
         assert g.command(0.0, 0.0, g.begin_period())[0]
+    # it starts moving after standing still for 2 s: the window starts with the motion
+    dist = 0
+    for k in range(5):
+        clock.t += 0.1
+        dist += int(0.01 * r.TRANS_UNITS_PER_M)
+        feed(g, clock, dist=dist)
+        assert g.command(0.0, 0.1, g.begin_period())[0], k
+    for k in range(3):
+        clock.t += 0.1
+        dist += int(0.01 * r.TRANS_UNITS_PER_M)
+        feed(g, clock, dist=dist)
+        g.command(0.0, 0.1, g.begin_period())
+    assert g.tripped and "frozen" in g.last_abort.detail
 
 
 def test_reposition_mode_relaxations(rig):

@@ -379,7 +379,10 @@ class Guard:
         s = self.sensors
         key = tuple(s.sonar_raw.tolist())
         ref = self._frozen_ref
-        if ref is None or ref[0] != key:
+        still = ref is not None and abs(s.odo_dist_m - ref[2]) < 1e-4 and abs(s.odo_turn_rad - ref[3]) < 1e-4
+        if ref is None or ref[0] != key or still:
+            # the ranges changed, or the robot has not moved since: the window starts now
+            # (a robot standing still legitimately reads the same ranges for any length of time)
             self._frozen_ref = (key, t, s.odo_dist_m, s.odo_turn_rad)
             return
         if self._state != _ARMED:
