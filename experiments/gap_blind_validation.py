@@ -39,6 +39,30 @@ PROGS = ["(IFLTE FR FL TL TR)",
          "(IFLTE FL EDG TR (IFLTE FR EDG TL RHALT))",
          "(IFLTE BL FL FL TL)"]
 LEVELS = (0.1, 0.5, 0.9)
+#: weak magnitudes below the blind draws, to bracket each effect's detectability threshold
+SWEEP = {
+    "specular": ("specular:critical_deg=80", "specular:critical_deg=65"),
+    "beam": ("beam:half_deg=16", "beam:half_deg=13.5"),
+    "noise": ("noise:sigma_m=0.0005,rel=0", "noise:sigma_m=0.002,rel=0"),
+    "ring": ("ring:period_s=0.15",),
+    "blind": ("blind:min_m=0.08", "blind:min_m=0.13"),
+    "latency": ("latency:latency_s=0.04", "latency:latency_s=0.1"),
+    "turn_gain": ("turn_gain:gain=1.003", "turn_gain:gain=1.01"),
+    "speed": ("speed:scale=1.003", "speed:scale=1.01"),
+    "accel": ("accel:rot_rps2=20", "accel:rot_rps2=8"),
+    "odometry": ("odometry:distance=0.002,heading=0", "odometry:distance=0.006,heading=0"),
+}
+
+
+def strength(e) -> float:
+    """How far an effect is from nominal (per-effect scale, for ordering only)."""
+    m = e.magnitudes()
+    return {"specular": lambda: 90.0 - m["critical_deg"], "beam": lambda: abs(m["half_deg"] - 15.0),
+            "noise": lambda: m["sigma_m"] + m["rel"], "ring": lambda: m["period_s"],
+            "blind": lambda: m["min_m"], "latency": lambda: m["latency_s"],
+            "turn_gain": lambda: abs(m["gain"] - 1.0), "speed": lambda: abs(m["scale"] - 1.0) + m["decay_per_min"],
+            "accel": lambda: 1.0 / max(m["rot_rps2"], 1e-9) + (1.0 / m["trans_mps2"] if m["trans_mps2"] else 0.0),
+            "odometry": lambda: abs(m["distance"]) + abs(m["heading"])}[e.name]()
 
 
 def plan(quick: bool, seed: int) -> list[dict]:
@@ -51,6 +75,9 @@ def plan(quick: bool, seed: int) -> list[dict]:
     for name in singles:
         for lv in levels:
             cases.append({"kind": "single", "effects": (recorder.draw_effect(name, rng, lv),), "level": lv})
+        if not quick:
+            for spec in SWEEP[name]:
+                cases.append({"kind": "single", "effects": fx.parse_spec(spec), "level": None})
     n_null, n_pair, n_out = (1, 1, 1) if quick else (8, 8, 5)
     for i in range(n_null):
         cases.append({"kind": "null", "effects": recorder.draw_blind(seed * 1000 + i, "null")[1]})
@@ -64,8 +91,11 @@ def plan(quick: bool, seed: int) -> list[dict]:
 def run_case(i: int, case: dict, tmp: Path, runs: int, T: float, seed: int) -> dict:
     logs = tmp / f"case{i:03d}"
     sealed = tmp / f"case{i:03d}.truth.json"
+    extra = {"kind": case["kind"], "level": case.get("level")}
+    if case["kind"] == "single":
+        extra["strength"] = strength(case["effects"][0])
     recorder.record(PROGS, case["effects"], runs, logs, seed=seed * 1000 + i, time_limit_s=T,
-                    truth_path=sealed, truth_extra={"kind": case["kind"], "level": case.get("level")})
+                    truth_path=sealed, truth_extra=extra)
     t = time.perf_counter()
     doc = diagnosis.diagnose([logs], seed=seed).doc          # the diagnosis sees the logs only
     dt = time.perf_counter() - t
@@ -95,30 +125,33 @@ def magnitude_ok(fitted: dict, true: dict) -> dict:
             continue
         u = fitted["uncertainty"][p]
         rel = abs(v - t) / abs(t) if t != 0 else None
+        # a parameter whose truth is 0 (off) has no relative error: it counts for 2 sigma only
         out[p] = {"true": t, "fitted": v, "sigma": u, "rel_error": rel,
-                  "within_10pct": rel is not None and rel <= 0.10, "within_2sigma": abs(v - t) <= 2 * u}
+                  "within_10pct": None if rel is None else rel <= 0.10,
+                  "within_2sigma": abs(v - t) <= 2 * u + 1e-9}
     return out
 
 
 def score(results: list[dict]) -> dict:
     lib = list(fx.LIBRARY)
     singles = [r for r in results if r["truth"]["kind"] == "single"]
-    detected = {}
+    curve = {}
     for r in singles:
         name = r["truth"]["effect_list"][0]["name"]
-        detected.setdefault(name, []).append((r["truth"]["level"], r["verdict"] != "none",
-                                              r["truth"]["effect_list"][0]))
+        curve.setdefault(name, []).append({"spec": r["truth"]["effects"], "strength": r["truth"]["strength"],
+                                           "detected": r["verdict"] != "none", "top1": top1(r) == name})
     thresholds = {}
-    for name, rows in detected.items():
-        rows.sort(key=lambda x: x[0])
-        lv = None
+    for name, rows in curve.items():
+        rows.sort(key=lambda x: x["strength"])
+        thr = None
         for k in range(len(rows)):
-            if all(d for _, d, _ in rows[k:]):
-                lv = rows[k][0]
+            if all(x["detected"] and x["top1"] for x in rows[k:]):
+                thr = {"weakest_detected": rows[k]["spec"], "strength": rows[k]["strength"],
+                       "strongest_missed": rows[k - 1]["spec"] if k > 0 else None}
                 break
-        thresholds[name] = None if lv is None else {"level": lv, "magnitude": next(e for l, _, e in rows if l == lv)}
+        thresholds[name] = thr
     above = [r for r in singles if thresholds.get(r["truth"]["effect_list"][0]["name"]) is not None
-             and r["truth"]["level"] >= thresholds[r["truth"]["effect_list"][0]["name"]]["level"]]
+             and r["truth"]["strength"] >= thresholds[r["truth"]["effect_list"][0]["name"]]["strength"]]
     cols = lib + ["none", "unexplained"]
     conf = {n: {c: 0 for c in cols} for n in lib}
     mags = []
@@ -146,6 +179,7 @@ def score(results: list[dict]) -> dict:
     return {
         "n_cases": len(results),
         "detectability_threshold": thresholds,
+        "detection_curve": curve,
         "top1_accuracy_above_threshold": len(correct_above) / len(above) if above else None,
         "n_above_threshold": len(above),
         "top1_accuracy_all_singles": sum(top1(r) == r["truth"]["effect_list"][0]["name"] for r in singles) / max(len(singles), 1),
@@ -154,9 +188,11 @@ def score(results: list[dict]) -> dict:
         "null_false_alarms": sum(r["verdict"] != "none" for r in nulls) / len(nulls) if nulls else None,
         "outside_called_unexplained": sum(r["verdict"] == "unexplained" for r in outs) / len(outs) if outs else None,
         "magnitudes": mags,
-        "magnitude_within_10pct_or_2sigma": (sum(c["within_10pct"] or c["within_2sigma"] for c in mag_checks)
+        "magnitude_within_10pct_or_2sigma": (sum(bool(c["within_10pct"]) or c["within_2sigma"] for c in mag_checks)
                                              / len(mag_checks)) if mag_checks else None,
-        "magnitude_within_10pct": sum(c["within_10pct"] for c in mag_checks) / len(mag_checks) if mag_checks else None,
+        "magnitude_within_10pct": (sum(bool(c["within_10pct"]) for c in mag_checks if c["within_10pct"] is not None)
+                                   / max(1, sum(c["within_10pct"] is not None for c in mag_checks))),
+        "magnitude_within_2sigma": sum(c["within_2sigma"] for c in mag_checks) / len(mag_checks) if mag_checks else None,
         "closure_heldout_correct_cases": closure_beh,
         "mean_diagnosis_s": float(np.mean([r["elapsed_s"] for r in results])),
     }
@@ -257,10 +293,12 @@ def main(argv=None) -> int:
     figures(results, sc, out)
     keys = ("n_cases", "top1_accuracy_above_threshold", "n_above_threshold", "top1_accuracy_all_singles",
             "pairs_both_named", "null_false_alarms", "outside_called_unexplained",
-            "magnitude_within_10pct_or_2sigma", "magnitude_within_10pct", "mean_diagnosis_s", "elapsed_s")
+            "magnitude_within_10pct_or_2sigma", "magnitude_within_10pct", "magnitude_within_2sigma",
+            "mean_diagnosis_s", "elapsed_s")
     for k in keys:
         print(f"{k}: {sc[k]}")
-    print("detectability:", json.dumps({k: (v and v['level']) for k, v in sc["detectability_threshold"].items()}))
+    print("detectability:", json.dumps({k: v and (v["weakest_detected"], v["strongest_missed"])
+                                        for k, v in sc["detectability_threshold"].items()}))
     print("closure:", json.dumps({k: v["reduction"] for k, v in sc["closure_heldout_correct_cases"].items()}))
     for t in sc.get("transfer", []):
         print("transfer:", t["reality"], "nominal", t["nominal"]["mean_survived"], "corrected",
