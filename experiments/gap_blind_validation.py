@@ -218,20 +218,22 @@ def figures(results: list[dict], sc: dict, out: Path) -> None:
     fig.tight_layout()
     plot.save(fig, out / "confusion.png")
     mags = sc["magnitudes"]
-    if mags:
-        fig, ax = plt.subplots(figsize=(5, 5))
-        for mrow in mags:
-            for p, c in mrow.items():
-                if p == "effect" or not c["true"]:
-                    continue
-                ax.errorbar(c["true"] / abs(c["true"]), c["fitted"] / abs(c["true"]), yerr=c["sigma"] / abs(c["true"]),
-                            fmt="o", ms=4, label=f"{mrow['effect']}.{p}")
-        ax.plot([-1.1, 1.1], [-1.1, 1.1], "k-", lw=0.5)
-        ax.fill_between([-1.1, 1.1], [-1.21, 0.99], [-0.99, 1.21], color="0.9")
-        ax.set_xlabel("true magnitude (normalised)")
-        ax.set_ylabel("fitted / |true|  (grey: within 10 %)")
-        ax.legend(fontsize=5, ncol=2)
-        ax.set_title("Fitted against true magnitude")
+    pts = [(f"{m['effect']}.{p}", c) for m in mags for p, c in m.items()
+           if p != "effect" and c["true"] not in (0, 0.0)]
+    if pts:
+        fig, ax = plt.subplots(figsize=(8, 3.6))
+        labels = sorted({k for k, _ in pts})
+        for k, c in pts:
+            x = labels.index(k)
+            t = abs(c["true"])
+            ax.errorbar(x, 100 * (c["fitted"] - c["true"]) / t, yerr=200 * c["sigma"] / t, fmt="o", ms=3,
+                        color="tab:blue", capsize=2)
+        ax.axhspan(-10, 10, color="0.9", zorder=0)
+        ax.axhline(0, color="k", lw=0.5)
+        ax.set_xticks(range(len(labels)), labels, rotation=45, ha="right", fontsize=7)
+        ax.set_ylabel("fitted - true (% of true)")
+        ax.set_ylim(-60, 60)
+        ax.set_title("Magnitude error of correctly identified single effects (bars: 2 sigma; grey: 10 %)", fontsize=9)
         fig.tight_layout()
         plot.save(fig, out / "magnitudes.png")
     cl = sc["closure_heldout_correct_cases"]
