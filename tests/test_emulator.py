@@ -128,6 +128,7 @@ def test_faults_change_what_the_host_sees(emu_port):
     port.write(r.odometry_request() + r.dio_request() + r.sonar_run(True))
     read_packets(port, 0.2)
     emu.inject(Fault("stall", params={"stream": "sonar"}))
+    read_packets(port, 0.1)                    # frames already on their way
     pkts, _ = read_packets(port, 0.3)
     assert pkts and not any(p.port == r.SONAR_PORT for p in pkts)
     emu.clear_faults()
