@@ -255,7 +255,8 @@ def transfer_cases(results: list[dict], seeds, quick: bool, T: float) -> list:
     world = load_world("corridor")
     picks = [r for r in results if r["truth"]["kind"] == "single" and r["verdict"] == "identified"
              and r["truth"]["effect_list"][0]["name"] in ("latency", "specular", "blind")]
-    picks = sorted(picks, key=lambda r: -r["truth"]["level"])[: (1 if quick else 3)]
+    picks = sorted([r for r in picks if r["truth"].get("level") is not None],
+                   key=lambda r: -r["truth"]["level"])[: (1 if quick else 3)]
     out = []
     for r in picks:
         reality = fx.parse_spec(r["truth"]["effects"])
@@ -272,18 +273,26 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=str(ROOT / "docs" / "gap"))
     ap.add_argument("--no-transfer", action="store_true", help="skip the evolve-and-transfer test")
+    ap.add_argument("--from-results", default=None, metavar="FILE",
+                    help="re-score the cases of an earlier results.json (no new diagnoses) and redo the figures")
     a = ap.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     T, runs = (40.0, 2) if a.quick else (120.0, 2)
     t0 = time.perf_counter()
-    cases = plan(a.quick, a.seed)
-    results = []
-    from tqdm import tqdm
-    with tempfile.TemporaryDirectory() as tmp:
-        for i, c in enumerate(tqdm(cases, desc="pseudo-realities", file=sys.stderr)):
-            results.append(run_case(i, c, Path(tmp), runs, T, a.seed))
+    if a.from_results:
+        prev = json.loads(Path(a.from_results).read_text())
+        results = prev["cases"]
+        t0 -= prev["score"].get("cases_elapsed_s", 0.0)
+    else:
+        cases = plan(a.quick, a.seed)
+        results = []
+        from tqdm import tqdm
+        with tempfile.TemporaryDirectory() as tmp:
+            for i, c in enumerate(tqdm(cases, desc="pseudo-realities", file=sys.stderr)):
+                results.append(run_case(i, c, Path(tmp), runs, T, a.seed))
     sc = score(results)
+    sc["cases_elapsed_s"] = time.perf_counter() - t0
     (out / "results.json").write_text(json.dumps({"score": sc, "cases": results}, indent=1, default=float) + "\n")
     if not a.no_transfer:
         sc["transfer"] = transfer_cases(results, [a.seed + 1] if a.quick else [a.seed + 1, a.seed + 2],
