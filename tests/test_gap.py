@@ -150,3 +150,16 @@ def test_bad_input_is_a_clear_message(tmp, capsys):
         err = capsys.readouterr().err
         assert err.startswith("gprobot: error:") and "Traceback" not in err, (what, err)
     assert cli.main(["record", "(IFLTE FR", "--log", str(tmp / "x")]) == 2
+
+
+def test_record_cli_blind_seals_what_it_drew(tmp, capsys):
+    log = tmp / "blind_cli"
+    assert cli.main(["record", PROGS[0], "--blind", "11", "--runs", "2", "--log", str(log),
+                     "--time-limit", "10", "--tracker"]) == 0
+    assert "hidden (blind)" in capsys.readouterr().out
+    t = truth.unseal(tmp / "blind_cli.truth.json")
+    kind, effects = recorder.draw_blind(11)
+    assert t["blind_seed"] == 11 and t["kind"] == kind
+    assert len(list(log.glob("*.jsonl"))) == 2
+    assert cli.main(["record", PROGS[0], "--blind", "11", "--effects", "latency:latency_s=0.1",
+                     "--log", str(tmp / "blind_cli2")]) == 2
