@@ -111,9 +111,28 @@ def fig10(out: Path) -> None:
     print()
 
 
+def timing(out: Path) -> None:
+    """CPU seconds per GP run from the run caches (wall time depends on the machine's load)."""
+    import numpy as np
+    rows = []
+    for sub, label in (("fig7", "Fig. 7 run"), ("fig6", "Fig. 6 run")):
+        runs = [json.loads(f.read_text()) for f in sorted((out / "runs" / sub).glob("*.json"))]
+        for k in sorted({r["job"]["cases"] for r in runs}):
+            cpu = [r["cpu_s"] for r in runs if r["job"]["cases"] == k and "cpu_s" in r]
+            wall = [r["wall_s"] for r in runs if r["job"]["cases"] == k]
+            if wall:
+                rows.append((f"{label}, {k} case(s)", len(wall), np.median(cpu) if cpu else float("nan"),
+                             np.sum(cpu) if cpu else float("nan"), np.median(wall)))
+    print("| job | runs measured | median CPU s | total CPU s | median wall s (loaded machine) |")
+    print("|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r[0]} | {r[1]} | {r[2]:.0f} | {r[3]:.0f} | {r[4]:.0f} |")
+    print()
+
+
 def main(argv=None) -> int:
     out = Path(argv[0]) if argv else C.FIGURES
-    for f in (handbuilt, fig6, fig7, fig10):
+    for f in (handbuilt, fig6, fig7, fig10, timing):
         print(f"### {f.__name__}\n")
         try:
             f(out)
