@@ -1,0 +1,310 @@
+"""Transfer: do controllers evolved in the diagnosed (corrected) simulator transfer better?
+
+Issue 6's "proof that matters to the user".  For each pseudo-reality (the
+nominal simulator plus hidden effects, at stated magnitudes drawn the way the
+blind validation draws them):
+
+1. record run logs in it with :func:`gprobot.gap.recorder.record` (the blind
+   validation's 4 controllers x 2 start poses, tracker 5 mm / 5 mrad);
+2. diagnose them WITHOUT the truth (:func:`gprobot.gap.diagnosis.diagnose`
+   sees only the log directory) and build the corrected simulator from the
+   diagnosis' identified effects and fitted magnitudes (``doc["spec"]``);
+3. evolve with :func:`gprobot.evolve.run` in the nominal simulator (once per
+   seed, shared by all pseudo-realities) and in each corrected simulator (same
+   GP seeds: paired runs);
+4. test the best individual of every run in the pseudo-reality over 10 test
+   runs (10 jittered start poses that are not the 3 training poses, each with
+   its own noise draw), as the paper tested its best individual 10 times (8 of
+   10 survived, paper 4.3).
+
+Reported per pseudo-reality: survivals out of (runs x 10), nominal-evolved
+against corrected-evolved, Wilson 95 % intervals, a two-sided Fisher exact
+test on the pooled test runs (exact, with math.comb) and, because the 10 tests
+of one controller are not independent, an exact two-sided permutation test on
+the per-run survival counts (the evolution run is the unit of replication).
+
+    python experiments/gap_transfer.py            # full (~15 min on 2 cores)
+    python experiments/gap_transfer.py --quick    # CI smoke (< 30 s)
+
+Writes ``OUT/gap_transfer.json`` and ``OUT/gap_transfer.png`` (default figures/).
+"""
+from __future__ import annotations
+
+import itertools
+import math
+import sys
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _common  # noqa: E402  (puts the repository on sys.path)
+
+from gprobot.sim import effects as fx  # noqa: E402
+
+#: the blind validation's controllers (experiments/gap_blind_validation.py PROGS)
+PROGS = ["(IFLTE FR FL TL TR)",
+         "(IFLTE FM MSD (IFLTE FR FL TL TR) (IFLTE BR EDG TR (IFLTE FR EDG TL RHALT)))",
+         "(IFLTE FL EDG TR (IFLTE FR EDG TL RHALT))",
+         "(IFLTE BL FL FL TL)"]
+TEST_RUNS = 10          # paper 4.3: the best individual was tested 10 times
+
+
+def realities(quick: bool, seed: int) -> list[dict]:
+    """The pseudo-realities: blind-validation magnitude draws at a stated level of their interval.
+
+    Singles at level 0.9 (the strong end of ``recorder.BLIND_MAGNITUDES``: a gap
+    that should matter for behaviour), the pair at level 0.7.  The level is
+    fixed before any result is seen; the alternative (e.g. gain below or above
+    1) is drawn from ``seed``.
+    """
+    from gprobot.gap import recorder
+    rng = np.random.default_rng([seed, 0x7A5F])
+    names = ["latency", "turn_gain"] if quick else ["latency", "specular", "turn_gain", "speed"]
+    out = [{"name": n, "effects": (recorder.draw_effect(n, rng, 0.9),)} for n in names]
+    if not quick:
+        out.append({"name": "specular+turn_gain",
+                    "effects": (recorder.draw_effect("specular", rng, 0.7), recorder.draw_effect("turn_gain", rng, 0.7))})
+    for r in out:
+        r["spec"] = fx.format_spec(r["effects"])
+    return out
+
+
+# --------------------------------------------------------------------------- statistics
+def fisher_two_sided(a: int, b: int, c: int, d: int) -> float:
+    """Two-sided Fisher exact p for [[a, b], [c, d]]: tables no more likely than the observed one.
+
+    Exact rational arithmetic with math.comb (scipy is not installed).
+    """
+    r1, c1, n = a + b, a + c, a + b + c + d
+    den = math.comb(n, r1)
+    p = {x: Fraction(math.comb(c1, x) * math.comb(n - c1, r1 - x), den)
+         for x in range(max(0, r1 - (n - c1)), min(r1, c1) + 1)}
+    return float(sum(v for v in p.values() if v <= p[a]))
+
+
+def permutation_two_sided(x: list[int], y: list[int]) -> float:
+    """Exact two-sided permutation p for the difference of means of per-run counts.
+
+    Enumerates every split of the pooled runs (math.comb(n, len(x)) splits).
+    """
+    pooled, k = list(x) + list(y), len(x)
+    obs = abs(sum(x) / k - sum(y) / len(y))
+    hits = total = 0
+    tot = sum(pooled)
+    for idx in itertools.combinations(range(len(pooled)), k):
+        s = sum(pooled[i] for i in idx)
+        hits += abs(s / k - (tot - s) / len(y)) >= obs - 1e-12
+        total += 1
+    assert total == math.comb(len(pooled), k)
+    return hits / total
+
+
+# --------------------------------------------------------------------------- jobs (run in workers)
+def _one_thread():
+    import numba
+    numba.set_num_threads(1)
+
+
+def diagnose_job(job: dict) -> dict:
+    """Record logs in a pseudo-reality, then diagnose them from the log directory alone."""
+    _one_thread()
+    from gprobot.gap import diagnosis, recorder
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        logs = Path(tmp) / "logs"
+        recorder.record(PROGS, fx.parse_spec(job["reality"]), job["log_runs"], logs, seed=job["seed"],
+                        time_limit_s=job["log_s"], truth_path=Path(tmp) / "logs.truth.json")
+        t1 = time.perf_counter()
+        doc = diagnosis.diagnose([logs], seed=job["seed"]).doc     # sees the logs only, never the truth
+    return {"key": job["key"], "verdict": doc["verdict"], "spec": doc["spec"],
+            "diagnosed": [{"name": e["name"], "values": e["values"], "uncertainty": e["uncertainty"]}
+                          for e in doc["effects"]],
+            "ambiguous_with": doc["ambiguous_with"], "record_s": t1 - t0, "diagnose_s": time.perf_counter() - t1}
+
+
+def _test(program: str, world, spec: str, poses, T: float, noise_seed: int) -> list[float]:
+    from gprobot.config import RobotConfig
+    from gprobot.sim.simulator import Simulator
+    from gprobot.tree import Population
+    sim = Simulator(world, cases=poses, robot=RobotConfig(time_limit_s=T), effects=fx.parse_spec(spec),
+                    seed=noise_seed, threads=1)
+    return sim.evaluate_cases(Population.from_sexprs([program])).survival_s[0].round(2).tolist()
+
+
+def evolve_job(job: dict) -> dict:
+    """One GP run in the (nominal or corrected) simulator; its best tested in the pseudo-realities."""
+    _one_thread()
+    from gprobot.config import GPConfig, RobotConfig
+    from gprobot.evolve import run
+    from gprobot.gap.recorder import start_poses
+    from gprobot.sim.simulator import Simulator
+    from gprobot.sim.world import load_world
+    world = load_world("corridor")
+    T = job["time_limit_s"]
+    t0 = time.perf_counter()
+    sim = Simulator(world, cases=job["cases"], robot=RobotConfig(time_limit_s=T),
+                    effects=fx.parse_spec(job["sim_spec"]), seed=job["gp_seed"], threads=1)
+    res = run(GPConfig(population=job["population"], generations=job["generations"],
+                       fitness_cases=job["cases"]), sim, seed=job["gp_seed"])
+    evolve_s = time.perf_counter() - t0
+    n_base = len(world.start_poses)
+    # jittered copies of the environment's poses, none of them a training pose
+    poses = start_poses(world, n_base + TEST_RUNS, job["test_seed"])[n_base:]
+    tests = {k: _test(res.best_program, world, spec, poses, T, job["test_seed"] + 1)
+             for k, spec in job["test_in"].items()}
+    own = _test(res.best_program, world, job["sim_spec"], poses, T, job["test_seed"] + 1)
+    return {"key": job["key"], "gp_seed": job["gp_seed"], "best": res.best_program, "best_raw": res.best_raw,
+            "best_generation": res.best_generation, "tests": tests, "own_sim_survival_s": own,
+            "evolve_s": evolve_s}
+
+
+# --------------------------------------------------------------------------- experiment
+def settings(quick: bool) -> dict:
+    if quick:
+        return {"population": 20, "generations": 3, "cases": 3, "seeds": 2, "time_limit_s": 40.0,
+                "log_runs": 2, "log_s": 40.0}
+    return {"population": 75, "generations": 20, "cases": 3, "seeds": 8, "time_limit_s": 120.0,
+            "log_runs": 2, "log_s": 120.0}
+
+
+def summarise(reality: dict, diag: dict, nominal: list, corrected: list, T: float) -> dict:
+    key = reality["name"]
+
+    def side(runs, label):
+        surv = [r["tests"][key] for r in runs]
+        per_run = [int(sum(s >= T - 1e-9 for s in ss)) for ss in surv]
+        k, n = sum(per_run), len(per_run) * TEST_RUNS
+        own = [int(sum(s >= T - 1e-9 for s in r["own_sim_survival_s"])) for r in runs]
+        return {"label": label, "survived": k, "tests": n, "wilson95": _common.wilson(k, n),
+                "per_run_survived": per_run, "runs_with_8_of_10": int(sum(c >= 8 for c in per_run)),
+                "mean_survival_s": float(np.mean(surv)), "per_run_mean_survival_s": [float(np.mean(s)) for s in surv],
+                "own_sim_survived_per_run": own, "best": [r["best"] for r in runs]}
+    a, b = side(nominal, "nominal"), side(corrected, "corrected")
+    p_pool = fisher_two_sided(b["survived"], b["tests"] - b["survived"], a["survived"], a["tests"] - a["survived"])
+    p_run = permutation_two_sided(b["per_run_survived"], a["per_run_survived"])
+    truth_names = sorted(e.name for e in reality["effects"])
+    diag_names = sorted(e["name"] for e in diag["diagnosed"])
+    if a["survived"] >= 0.9 * a["tests"]:
+        finding = ("no help needed: the nominal-evolved controllers already survive this pseudo-reality "
+                   "(the gap does not matter for behaviour)")
+    elif b["survived"] != a["survived"] and max(p_pool, p_run) < 0.05:
+        finding = "corrected simulator transfers " + ("better" if b["survived"] > a["survived"] else "WORSE")
+    elif b["survived"] != a["survived"] and p_pool < 0.05:
+        finding = (("better" if b["survived"] > a["survived"] else "worse") + " on the pooled test runs, but not "
+                   "significant per GP run (the run is the unit of replication)")
+    elif not diag_names:
+        finding = "no difference expected: the diagnosis found no effect, so corrected = nominal"
+    elif sum(b["own_sim_survived_per_run"]) < 0.5 * b["tests"]:
+        finding = ("no significant difference: evolution in the corrected simulator rarely found controllers "
+                   "that survive even there (harder task, small GP budget)")
+    else:
+        finding = "no significant difference"
+    diag = {k: v for k, v in diag.items() if not k.endswith("_s")}       # timings go to doc["timing"]
+    return {"reality": reality["spec"], "truth_effects": truth_names, "diagnosis": diag,
+            "diagnosed_right": truth_names == diag_names, "nominal": a, "corrected": b,
+            "fisher_p_pooled": p_pool, "permutation_p_per_run": p_run, "finding": finding}
+
+
+def main(argv=None) -> int:
+    ap = _common.parser(__doc__.splitlines()[0])
+    a = ap.parse_args(argv)
+    st = settings(a.quick)
+    T = st["time_limit_s"]
+    reals = realities(a.quick, a.seed)
+    gp_seeds = [a.seed * 100 + k + 1 for k in range(st["seeds"])]
+    t0 = time.perf_counter()
+    from tqdm import tqdm
+
+    def ev_job(key, spec, s, test_in):
+        return {"key": key, "sim_spec": spec, "gp_seed": s, "test_seed": a.seed * 1000 + 17, "test_in": test_in,
+                "population": st["population"], "generations": st["generations"], "cases": st["cases"],
+                "time_limit_s": T}
+    diags, evo = {}, {}
+    n_runs = len(gp_seeds) * (1 + len(reals))
+    with ProcessPoolExecutor(max_workers=a.workers) as pool, \
+            tqdm(total=n_runs, desc="GP runs", unit="run", file=sys.stderr) as bar:
+        futs = {}
+        for i, r in enumerate(reals):   # diagnoses first: their corrected runs wait on them
+            futs[pool.submit(diagnose_job, {"key": r["name"], "reality": r["spec"], "seed": a.seed * 1000 + i,
+                                            "log_runs": st["log_runs"], "log_s": st["log_s"]})] = "diag"
+        test_all = {r["name"]: r["spec"] for r in reals}
+        for s in gp_seeds:
+            futs[pool.submit(evolve_job, ev_job("nominal", "", s, test_all))] = "evo"
+        while futs:
+            done = next(as_completed(futs))
+            kind = futs.pop(done)
+            res = done.result()
+            if kind == "diag":
+                diags[res["key"]] = res
+                r = next(x for x in reals if x["name"] == res["key"])
+                for s in gp_seeds:
+                    futs[pool.submit(evolve_job, ev_job(res["key"], res["spec"], s, {r["name"]: r["spec"]}))] = "evo"
+            else:
+                evo[(res["key"], res["gp_seed"])] = res
+                bar.update(1)
+    elapsed = time.perf_counter() - t0
+    nominal = [evo[("nominal", s)] for s in gp_seeds]
+    rows = [summarise(r, diags[r["name"]], nominal, [evo[(r["name"], s)] for s in gp_seeds], T) for r in reals]
+    evolve_s = [v["evolve_s"] for v in evo.values()]
+    doc = {"command": _common.command_line(), "settings": {**st, "quick": a.quick, "seed": a.seed, "gp_seeds": gp_seeds,
+                                                           "test_runs": TEST_RUNS, "workers": a.workers,
+                                                           "controllers_logged": PROGS},
+           "realities": rows, "elapsed_s": elapsed,
+           "timing": {"evolve_s_median": float(np.median(evolve_s)), "evolve_s_max": float(np.max(evolve_s)),
+                      "diagnose_s": {k: v["diagnose_s"] for k, v in diags.items()},
+                      "record_s": {k: v["record_s"] for k, v in diags.items()}}}
+    name = "gap_transfer_quick" if a.quick else "gap_transfer"
+    _common.write_json(a.out / f"{name}.json", doc)
+    figure(rows, st, a.out / f"{name}.png")
+    for r in rows:
+        n, c = r["nominal"], r["corrected"]
+        print(f"{r['reality']:<48} diagnosed {r['diagnosis']['spec'] or '-':<44} nominal {n['survived']:>3}/{n['tests']} "
+              f"({n['mean_survival_s']:.0f} s)  corrected {c['survived']:>3}/{c['tests']} ({c['mean_survival_s']:.0f} s)  "
+              f"Fisher p={r['fisher_p_pooled']:.3g}  per-run p={r['permutation_p_per_run']:.3g}  {r['finding']}")
+    print(f"elapsed {elapsed:.0f} s; GP run median {np.median(evolve_s):.1f} s")
+    return 0
+
+
+def figure(rows: list[dict], st: dict, path: Path) -> None:
+    from gprobot import plot
+    plt = plot.plt
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    x = np.arange(len(rows))
+    for j, (lab, col) in enumerate((("nominal", "tab:gray"), ("corrected", "tab:blue"))):
+        frac = np.array([r[lab]["survived"] / r[lab]["tests"] for r in rows])
+        lo = np.array([r[lab]["wilson95"][0] for r in rows])
+        hi = np.array([r[lab]["wilson95"][1] for r in rows])
+        xx = x + (j - 0.5) * 0.38
+        ax1.bar(xx, 100 * frac, 0.36, color=col, label=f"evolved in {lab} sim",
+                yerr=100 * np.vstack([frac - lo, hi - frac]), capsize=3)
+        for i, r in enumerate(rows):
+            ax1.scatter(np.full(len(r[lab]["per_run_survived"]), xx[i]) + np.linspace(-0.12, 0.12, len(r[lab]["per_run_survived"])),
+                        10 * np.array(r[lab]["per_run_survived"]), s=8, color="k", zorder=3)
+            ax2.scatter(np.full(len(r[lab]["per_run_mean_survival_s"]), xx[i]),
+                        r[lab]["per_run_mean_survival_s"], s=12, color=col, alpha=0.7)
+        ax2.bar(xx, [r[lab]["mean_survival_s"] for r in rows], 0.36, color=col, alpha=0.35)
+    labels = [r["reality"].replace(";", "\n").replace(",", ",\n") for r in rows]
+    for ax in (ax1, ax2):
+        ax.set_xticks(x, labels, fontsize=6)
+    for i, r in enumerate(rows):
+        ax1.text(i, 103, f"p={min(r['fisher_p_pooled'], 1):.2g}\nrun p={r['permutation_p_per_run']:.2g}",
+                 ha="center", fontsize=6)
+    ax1.set_ylim(0, 118)
+    ax1.set_ylabel("test runs survived in pseudo-reality (%)")
+    ax1.legend(fontsize=7, loc="lower right")
+    ax1.set_title(f"Best of each GP run, {TEST_RUNS} tests each (dots: per run; bars: Wilson 95 %)", fontsize=8)
+    ax2.set_ylabel("mean survival time (s)")
+    ax2.axhline(st["time_limit_s"], color="k", lw=0.5, ls="--")
+    ax2.set_title(f"pop {st['population']}, {st['generations']} gen, {st['cases']} cases x {st['time_limit_s']:.0f} s, "
+                  f"{st['seeds']} seeds", fontsize=8)
+    fig.tight_layout()
+    plot.save(fig, path)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,71 @@
+"""experiments/gap_transfer.py: the transfer test of the gap diagnosis (--quick, and its statistics)."""
+from __future__ import annotations
+
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "experiments" / "gap_transfer.py"
+
+
+def _module():
+    spec = importlib.util.spec_from_file_location("gap_transfer", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_fisher_matches_known_values():
+    gt = _module()
+    # Fisher's tea-tasting table: two-sided p = 34/70
+    assert gt.fisher_two_sided(3, 1, 1, 3) == pytest.approx(34 / 70)
+    assert gt.fisher_two_sided(10, 0, 0, 10) == pytest.approx(2 / 184756)
+    assert gt.fisher_two_sided(5, 5, 5, 5) == pytest.approx(1.0)
+    # symmetric in the swap of the two rows
+    assert gt.fisher_two_sided(7, 13, 15, 5) == pytest.approx(gt.fisher_two_sided(15, 5, 7, 13))
+
+
+def test_permutation_test_exact_values():
+    gt = _module()
+    # complete separation of 3 vs 3 runs: 2 of the C(6,3) = 20 splits are as extreme
+    assert gt.permutation_two_sided([10, 10, 10], [0, 0, 0]) == pytest.approx(2 / 20)
+    assert gt.permutation_two_sided([4, 4], [4, 4]) == 1.0
+    assert gt.permutation_two_sided([9, 8, 10, 7], [1, 0, 2, 3]) == pytest.approx(2 / 70)
+
+
+def _run(out: Path, workers: int) -> dict:
+    subprocess.run([sys.executable, str(SCRIPT), "--quick", "--out", str(out), "--workers", str(workers)],
+                   check=True, capture_output=True, text=True, timeout=120)
+    assert (out / "gap_transfer_quick.png").stat().st_size > 1000
+    return json.loads((out / "gap_transfer_quick.json").read_text())
+
+
+def test_quick_run_is_consistent_and_deterministic(tmp_path):
+    doc = _run(tmp_path / "a", 2)
+    st = doc["settings"]
+    assert st["quick"] is True and st["test_runs"] == 10
+    names = {r["reality"].split(":")[0] for r in doc["realities"]}
+    assert names == {"latency", "turn_gain"}
+    for r in doc["realities"]:
+        for side in ("nominal", "corrected"):
+            s = r[side]
+            assert len(s["per_run_survived"]) == st["seeds"]
+            assert s["tests"] == st["seeds"] * st["test_runs"]
+            assert s["survived"] == sum(s["per_run_survived"])
+            assert 0 <= s["mean_survival_s"] <= st["time_limit_s"]
+            lo, hi = s["wilson95"]
+            assert lo <= s["survived"] / s["tests"] <= hi
+        assert 0 < r["fisher_p_pooled"] <= 1 and 0 < r["permutation_p_per_run"] <= 1
+        # the corrected simulator is the diagnosis' fit, not the truth: latency comes back in
+        # whole control periods (0.91 s -> 0.9 s), the turn gain with a fitting error
+        assert r["diagnosis"]["spec"] != r["reality"]
+        assert r["diagnosed_right"]
+    # the nominal runs are shared: the same best programs under every pseudo-reality
+    assert doc["realities"][0]["nominal"]["best"] == doc["realities"][1]["nominal"]["best"]
+    again = _run(tmp_path / "b", 1)
+    assert again["realities"] == doc["realities"]      # same --seed, other worker count: same results
