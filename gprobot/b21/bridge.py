@@ -247,7 +247,9 @@ class Bridge:
                          snap.bump, turn_c, speed_c, odometry=snap.odometry, **extra)
             # the next period boundary still ahead: a late period is skipped, never caught up in a burst
             k = max(k + 1, int((self.clock.now() - t0) / period) + 1)
-        ab = g.aborts[-1] if len(g.aborts) > n_aborts else None
+        # under the guard's lock: the state flips to tripped before the abort is recorded
+        new = g.aborts_since(n_aborts)
+        ab = new[-1] if new else None
         if ab is not None:
             reason, detail = ab.reason, ab.detail
             t_end = max(0.0, min(limit, ab.t_detect - t0))

@@ -279,7 +279,13 @@ class Guard:
 
     @property
     def last_abort(self) -> Abort | None:
-        return self.aborts[-1] if self.aborts else None
+        with self._lock:
+            return self.aborts[-1] if self.aborts else None
+
+    def aborts_since(self, n: int) -> list[Abort]:
+        """The aborts after the first ``n``; takes the lock, so a trip in progress completes first."""
+        with self._lock:
+            return list(self.aborts[n:])
 
     def _event(self, kind: str, detail: str = "") -> None:
         self.events.append((self.clock.now(), kind, detail))
