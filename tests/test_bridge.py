@@ -61,9 +61,12 @@ def test_a_case_runs_the_interpreter_and_logs_it(session, tmp_path):
     np.testing.assert_allclose(rot, log.cmd_turn, atol=1.0 / r.ROT_UNITS_PER_RAD)
     assert all(v == pytest.approx(0.1, abs=1e-5) for _, a, v in emu.motion_rx if a == 0 and v)
     # the case ends with stop + brake, and the odometry path follows the emulated robot
-    time.sleep(0.1)
+    time.sleep(0.3)
     assert emu.braked and emu.cmd == [0.0, 0.0]
-    np.testing.assert_allclose(log.odometry[-1, :2], emu.sim.odometry[:2], atol=0.02)
+    # standing still now: the bridge's odometry equals the base's (up to the raw units)
+    np.testing.assert_allclose(br.guard.sensors.pose[:2], emu.sim.odometry[:2], atol=1e-3)
+    # and the last logged pose is less than a few periods of motion before it
+    assert np.hypot(*(log.odometry[-1, :2] - emu.sim.odometry[:2])) < 0.05
     assert emu.unsafe == []
 
 
