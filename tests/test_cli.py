@@ -133,3 +133,9 @@ def test_a_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
     assert (killed / "stats.jsonl").read_text() == (whole / "stats.jsonl").read_text()
     assert (killed / "best.sexpr").read_text() == (whole / "best.sexpr").read_text()
     assert n_before < 6 or proc.returncode == 0      # it was killed mid-run (or had just finished)
+
+
+def test_robot_options_need_a_robot(tmp_path, capsys):
+    assert run_cli("evolve", "--robot-time-limit", "5", "--out", tmp_path / "r") == 2
+    assert "go with --robot" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()

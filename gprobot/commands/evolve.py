@@ -31,11 +31,15 @@ def register(p: argparse.ArgumentParser) -> None:
                    help="continue the run in DIR with the settings stored there (give no other settings)")
     p.add_argument("--robot", metavar="URL",
                    help="evaluate on a B21r (or the emulator) at this serial URL instead of the simulator")
+    p.add_argument("--robot-time-limit", type=float, default=None, metavar="S",
+                   help="with --robot: length of a fitness case in seconds (default: 300, the paper's)")
+    p.add_argument("--robot-time-scale", type=float, default=None, metavar="X",
+                   help="with --robot: the emulator's time scale (1 for a real robot)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 _SETTING_FLAGS = ("env", "fitness_cases", "fitness", "effects", "population", "generations", "elitism",
-                  "seed", "out", "robot")
+                  "seed", "out", "robot", "robot_time_limit", "robot_time_scale")
 
 
 def _check_resume_alone(args, parser_defaults) -> None:
@@ -63,7 +67,14 @@ def _settings_from(args) -> tuple[dict, "GPConfig", int]:  # noqa: F821
         cfg = dataclasses.replace(cfg, **overrides)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    settings = {"env": args.env, "effects": format_spec(parse_spec(args.effects)), "robot": args.robot}
+    if not args.robot and (args.robot_time_limit is not None or args.robot_time_scale is not None):
+        raise UsageError("--robot-time-limit and --robot-time-scale go with --robot URL")
+    for name in ("robot_time_limit", "robot_time_scale"):
+        v = getattr(args, name)
+        if v is not None and not v > 0:
+            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {v}")
+    settings = {"env": args.env, "effects": format_spec(parse_spec(args.effects)), "robot": args.robot,
+                "robot_time_limit_s": args.robot_time_limit, "robot_time_scale": args.robot_time_scale}
     seed = DEFAULT_SEED if args.seed is None else args.seed
     return settings, cfg, seed
 
@@ -76,8 +87,13 @@ def _fitness_for(settings: dict, cfg, seed: int, threads, out_dir: Path):
             from ..b21.robot_fitness import make_robot_fitness
         except ImportError:
             raise UsageError("evolution on a robot is not available in this installation") from None
+        extra = {}
+        if settings.get("robot_time_limit_s") is not None:
+            extra["time_limit_s"] = settings["robot_time_limit_s"]
+        if settings.get("robot_time_scale") is not None:
+            extra["time_scale"] = settings["robot_time_scale"]
         return make_robot_fitness(settings["robot"], out_dir, cfg.fitness_cases, settings["env"],
-                                  fitness=cfg.fitness)
+                                  fitness=cfg.fitness, **extra)
     world = common.load_world_or_fail(settings["env"])
     try:
         return Simulator(world, cases=cfg.fitness_cases, effects=settings["effects"], fitness=cfg.fitness,
