@@ -53,26 +53,31 @@ class Wire:
         self.bytes = b""
 
 
-def sonar_packet(ranges_centre_m, only=None):
+def us(t):
+    """The base's timestamp for robot time t (the fake base's clock reads the host's, microseconds)."""
+    return int(round(t * 1e6))
+
+
+def sonar_packet(ranges_centre_m, only=None, ts=0):
     readings = []
     for i, m in enumerate(ranges_centre_m):
         if only is not None and i not in only:
             continue
         raw = r.SONAR_NO_ECHO_RAW if m is None else int(round((m - ROBOT.radius_m) * r.SONAR_UNITS_PER_M))
         readings.append(((i // 4) * 16 + i % 4, raw))
-    return r.Framer().feed(r.sonar_report(readings, 0))[0]
+    return r.Framer().feed(r.sonar_report(readings, ts))[0]
 
 
 def feed(g, clock, sonar=1.5, bump=False, dist=0, bear=0, skip=()):
     t = clock.now()
     s = [sonar] * 24 if not isinstance(sonar, list) else sonar
     if "sonar" not in skip:
-        g.on_packet(sonar_packet(s), t)
+        g.on_packet(sonar_packet(s, ts=us(t)), t)
     if "odo" not in skip:
-        g.on_packet(r.Framer().feed(r.mot_report(0, dist, 0, 0))[0], t)
-        g.on_packet(r.Framer().feed(r.mot_report(1, bear, 0, 0))[0], t)
+        g.on_packet(r.Framer().feed(r.mot_report(0, dist, 0, us(t)))[0], t)
+        g.on_packet(r.Framer().feed(r.mot_report(1, bear, 0, us(t)))[0], t)
     if "dio" not in skip:
-        g.on_packet(r.Framer().feed(r.dio_report(0x40, 1 if bump else 0, 0))[0], t)
+        g.on_packet(r.Framer().feed(r.dio_report(0x40, 1 if bump else 0, us(t)))[0], t)
 
 
 @pytest.fixture
@@ -119,7 +124,7 @@ def test_sonar_abort_stops_brakes_and_latches(rig):
     clock.t += 0.05
     s = [1.5] * 24
     s[11] = 0.39
-    g.on_packet(sonar_packet(s, only={11}), clock.now())
+    g.on_packet(sonar_packet(s, only={11}, ts=us(clock.now())), clock.now())
     assert g.tripped and g.last_abort.reason == "sonar_abort" and "sonar 12" in g.last_abort.detail
     assert ends_with_stop_and_brake(wire)
     n = len(wire.motion())
@@ -144,9 +149,9 @@ def test_bumper_abort_and_dio_addresses(rig):
     g, clock, wire = rig
     feed(g, clock)
     g.arm()
-    g.on_packet(r.Framer().feed(r.dio_report(0x31, 0xF, 0))[0], clock.now())  # heading index, not a bump
+    g.on_packet(r.Framer().feed(r.dio_report(0x31, 0xF, us(clock.now())))[0], clock.now())  # heading index, not a bump
     assert g.armed
-    g.on_packet(r.Framer().feed(r.dio_report(0x4D, 0x8, 0))[0], clock.now())
+    g.on_packet(r.Framer().feed(r.dio_report(0x4D, 0x8, us(clock.now())))[0], clock.now())
     assert g.tripped and g.last_abort.reason == "bump" and "0x4D" in g.last_abort.detail
     assert ends_with_stop_and_brake(wire)
 
@@ -264,6 +269,66 @@ def test_operator_stop_from_a_signal_handler_is_done_by_the_watchdog(rig):
     assert g.last_abort.reason == "operator" and ends_with_stop_and_brake(wire)
 
 
+def test_freshness_goes_by_the_base_timestamp_not_the_receive_time(rig):
+    """A starved reader gets a report late: its age is counted from when the base made it."""
+    g, clock, wire = rig
+    for _ in range(3):                        # reports received 1 ms after they were made: offset known
+        feed(g, clock)
+        clock.t += 0.025
+    g.arm()
+    t_made = clock.now()
+    feed(g, clock)                            # the last report of sonar 12 before it goes dead ...
+    s = [1.5] * 24
+    others = set(range(24)) - {11}
+    clock.t += 0.3                            # ... received by the starved reader 0.3 s late
+    g.on_packet(sonar_packet(s, only=others, ts=us(t_made)), clock.now())
+    g.on_packet(sonar_packet(s, only={11}, ts=us(t_made)), clock.now())
+    while clock.now() < t_made + TH.sonar_stale_s - 0.02:
+        clock.t += 0.02
+        feed(g, clock, skip=("sonar",))
+        g.on_packet(sonar_packet(s, only=others, ts=us(clock.now())), clock.now())
+        assert g.command(0.0, 0.1, g.begin_period())[0]
+    clock.t = t_made + TH.sonar_stale_s + 0.005   # by receive time it is only 0.205 s old
+    n = len(wire.motion())
+    assert not g.command(0.0, 0.1, g.begin_period())[0]
+    ab = g.last_abort
+    assert g.tripped and "sonar 12 stale" in ab.detail
+    assert ab.t_detect == pytest.approx(t_made + TH.sonar_stale_s, abs=1e-6)
+    assert len(wire.motion()) == n and ends_with_stop_and_brake(wire)
+
+
+@pytest.mark.parametrize("ts_of", [lambda t: 0, lambda t: us(t) // 1000, lambda t: us(t) * 10,
+                                   lambda t: us(t) + 3_000_000_000])
+def test_no_base_clock_makes_data_look_fresher_than_its_receive_time(rig, ts_of):
+    """Frozen, slow, fast or far-off base clocks: never a later data time than the receive time."""
+    g, clock, wire = rig
+    for k in range(40):
+        t = clock.now()
+        g.on_packet(r.Framer().feed(r.mot_report(0, 0, 0, ts_of(t)))[0], t)
+        assert g.sensors.odo_t[0] <= t
+        clock.t += 0.025 + 0.01 * (k % 3)
+    t_last = g.sensors.odo_t[0]
+    clock.t += TH.odometry_stale_s
+    feed(g, clock, skip=("odo",))
+    assert g.stale(clock.now()) is not None and clock.now() - t_last >= TH.odometry_stale_s
+
+
+def test_base_timestamps_unwrap_across_32_bits(rig):
+    g, clock, wire = rig
+    clock.t = 4294.9                          # the microsecond counter wraps at 4294.967296 s
+    for _ in range(8):
+        feed(g, clock)
+        g.check(clock.now())
+        clock.t += 0.025
+    g.arm()
+    for _ in range(20):
+        feed(g, clock)
+        g.check(clock.now())
+        assert g.command(0.0, 0.0, g.begin_period())[0]
+        clock.t += 0.025
+    assert g.armed and g.sensors.sonar_t.min() == pytest.approx(clock.now() - 0.025)
+
+
 def test_frozen_sonar_while_moving(rig):
     g, clock, wire = rig
     feed(g, clock, dist=0)
@@ -316,10 +381,10 @@ def test_reposition_mode_relaxations(rig):
     assert g.armed
     s2 = list(s)
     s2[11] = 0.35                             # now something in front
-    g.on_packet(sonar_packet(s2, only={11}), clock.now())
+    g.on_packet(sonar_packet(s2, only={11}, ts=us(clock.now())), clock.now())
     assert g.tripped and g.last_abort.reason == "sonar_abort"
     g.arm("reposition")
-    g.on_packet(r.Framer().feed(r.dio_report(0x45, 1, 0))[0], clock.now())   # a newly pressed panel
+    g.on_packet(r.Framer().feed(r.dio_report(0x45, 1, us(clock.now())))[0], clock.now())   # a newly pressed panel
     assert g.tripped and g.last_abort.reason == "bump"
 
 

@@ -44,6 +44,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -102,6 +103,9 @@ class GuardThresholds:
     max_speed_mps: float = 0.10          # hard limit: the paper's constant speed (3.1)
     reposition_clear_m: float = 0.40     # while repositioning, sonars facing the travel must stay above this
     reposition_sector_rad: float = 45 * DEG   # ... those within this angle of the travel direction (choice)
+    offset_window_s: float = 10.0        # the host-base clock offset is the smallest receive delay seen
+                                         # within this window (long against any starvation, short
+                                         # against crystal drift: 50 ppm x 10 s = 0.5 ms)
 
     def __post_init__(self) -> None:
         for f in self.__dataclass_fields__:
@@ -137,8 +141,56 @@ class Snapshot:
     complete: bool             # all 24 sonars, both odometry axes and a bumper report seen
 
 
+class BaseTime:
+    """Maps the base's report timestamps onto the host clock, for judging freshness.
+
+    Why: a report's *receive* time is late whenever the host process was
+    starved, so a stream judged by receive time looks fresher than it is (the
+    campaign's 'one sonar goes dead' miss).  The rFLEX reports carry the
+    base's own timestamp (research 1.6; microseconds assumed, as the report
+    periods, b21.md point 3).  ``t_rx - ts = offset + delay`` with delay >= 0,
+    so the smallest ``t_rx - ts`` over a window estimates ``offset`` (plus the
+    minimum delay, a few ms).  The data time of a report is
+    ``min(t_rx, ts + offset_est)``: never later than its receive time, so
+    freshness judged this way is never less strict than by receive time,
+    whatever the timestamps do (a frozen or slow base clock makes the data look
+    old: a safe stop; a fast one only lowers the estimate).
+    """
+
+    US = 1e-6                                  # seconds per timestamp unit (assumed, b21.md point 3)
+
+    def __init__(self, window_s: float = 10.0):
+        self.window_s = float(window_s)
+        self._last_raw: int | None = None
+        self._base_s = 0.0                     # unwrapped base seconds of the last timestamp
+        self._mins: deque = deque()            # (t_rx, t_rx - ts), delays increasing: a sliding minimum
+        self.offset_s = math.nan
+
+    def data_time(self, ts_raw: int, t_rx: float) -> float:
+        """Host time at which the base made the report stamped ``ts_raw``, received at ``t_rx``."""
+        raw = int(ts_raw) & 0xFFFFFFFF
+        if self._last_raw is None:
+            self._base_s = raw * self.US
+        else:                                  # unwrap the 32-bit counter (wraps every 71.6 min)
+            self._base_s += _delta32(raw, self._last_raw) * self.US
+        self._last_raw = raw
+        d = t_rx - self._base_s
+        q = self._mins
+        while q and q[-1][1] >= d:
+            q.pop()
+        q.append((t_rx, d))
+        while q[0][0] < t_rx - self.window_s:
+            q.popleft()
+        self.offset_s = q[0][1]
+        return min(t_rx, self._base_s + self.offset_s)
+
+
 class SensorState:
-    """Latest values with their receive times, fed by decoded packets (not thread-safe; the guard locks)."""
+    """Latest values with their data times, fed by decoded packets (not thread-safe; the guard locks).
+
+    ``sonar_t``, ``odo_t``, ``bump_t`` are the times the base made the reports
+    (:class:`BaseTime`); ``last_rx_t`` is the receive time of the last valid packet.
+    """
 
     def __init__(self, robot: config.RobotConfig, start_pose=(0.0, 0.0, 0.0)):
         self.robot = robot
@@ -245,6 +297,7 @@ class Guard:
         self.robot = robot
         self.th = thresholds
         self.sensors = SensorState(robot, start_pose)
+        self.base_time = BaseTime(thresholds.offset_window_s)
         self.bearings = config.sonar_bearings_rad()
         self._lock = threading.RLock()
         self._state = _DISARMED
@@ -327,15 +380,19 @@ class Guard:
         with self._lock:
             s = self.sensors
             s.last_rx_t = t
+            if isinstance(rep, (rflex.SonarReport, rflex.MotReport, rflex.DioReport)):
+                # freshness and the frozen window go by when the base made the report, not by
+                # when a possibly starved reader got to it (BaseTime); detection stays at t
+                td = self.base_time.data_time(rep.timestamp, t)
             if isinstance(rep, rflex.SonarReport):
-                idx = s.on_sonar(rep, t)
+                idx = s.on_sonar(rep, td)
                 if idx:
                     self._check_sonar(idx, t)
-                    self._check_frozen(t)
+                    self._check_frozen(td)
             elif isinstance(rep, rflex.MotReport):
-                s.on_mot(rep, t)
+                s.on_mot(rep, td)
             elif isinstance(rep, rflex.DioReport):
-                if s.on_dio(rep, t):
+                if s.on_dio(rep, td):
                     self._check_bump(t)
 
     def on_bad_packets(self, n: int, t: float, detail: str = "") -> None:
@@ -400,6 +457,24 @@ class Guard:
                 self.trip("watchdog", f"sonar frozen: all 24 ranges unchanged for {t - ref[1]:.2f} s "
                           "while the robot moved", t_detect=t)
 
+    def _frozen_by_time(self, t: float) -> tuple[str, float] | None:
+        """No sonar change seen for ``frozen_sonar_s`` (data time) while the robot moved.
+
+        The packet-driven check above confirms a freeze only when the next sonar
+        packet is decoded; a starved reader decodes it late.  Judged at ``t``
+        (watchdog, every command), "no evidence that the ranges changed" is
+        enough to refuse motion.
+        """
+        ref = self._frozen_ref
+        s = self.sensors
+        if ref is None or t - ref[1] < self.th.frozen_sonar_s:
+            return None
+        if abs(s.odo_dist_m - ref[2]) >= self.th.frozen_motion_m or \
+                abs(s.odo_turn_rad - ref[3]) >= self.th.frozen_turn_rad:
+            return (f"sonar frozen: no change in the 24 ranges for {t - ref[1]:.2f} s while the robot moved",
+                    ref[1] + self.th.frozen_sonar_s)
+        return None
+
     def stale(self, t: float) -> tuple[str, float] | None:
         """The first stale stream as (detail, time it became stale), or None."""
         s = self.sensors
@@ -429,7 +504,7 @@ class Guard:
                 why, self._pending_operator = self._pending_operator, None
                 self.trip("operator", why, t_detect=t)
             if self._state == _ARMED:
-                st = self.stale(t)
+                st = self.stale(t) or self._frozen_by_time(t)
                 if st is not None:
                     self.trip("link_lost" if ("link" in st[0] or "packet" in st[0]) else "watchdog",
                               st[0], t_detect=st[1])
@@ -554,7 +629,7 @@ class Guard:
                 self.rejected += 1
                 return False, turn_rps, speed_mps, False
             self._control_start = None
-            st = self.stale(t)
+            st = self.stale(t) or self._frozen_by_time(t)
             if st is not None:
                 self.trip("link_lost" if ("link" in st[0] or "packet" in st[0]) else "watchdog",
                           st[0], t_detect=st[1])
