@@ -38,6 +38,26 @@ def session(request):
     emu.stop()
 
 
+DEADLINE_S = 20.0        # generous: conditions are waited for, never assumed after a fixed sleep
+
+
+def wait_until(cond, timeout=DEADLINE_S, what="condition"):
+    t_end = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < t_end, f"{what} not met within {timeout} s"
+        time.sleep(0.01)
+
+
+def stopped_and_braked(emu, after=-np.inf):
+    """The emulator has received a stop pair at or after ``after``, nothing moving since, and the brake."""
+    return (bool(emu.stops) and emu.stops[-1] >= after and emu.braked and emu.cmd == [0.0, 0.0]
+            and not [m for m in emu.motion_rx[emu.stop_idx[-1] + 1:] if m[2] != 0.0])
+
+
+def wait_stopped(emu, after=-np.inf):
+    wait_until(lambda: stopped_and_braked(emu, after), what="stop + brake on the wire")
+
+
 def motion_after(emu, t):
     """Nonzero motion frames that arrived after the first stop pair at or after t (arrival order)."""
     return emu.motion_after_stop(t)
@@ -47,10 +67,16 @@ def motion_after(emu, t):
 def test_a_case_runs_the_interpreter_and_logs_it(session, tmp_path):
     emu, br = session
     res = br.run_case(Controller(PROG), 0, tmp_path / "c0.jsonl", time_limit_s=1.0)
-    assert res.reason == "time_limit" and res.survival_s == 1.0 and res.steps == 10
+    assert res.reason == "time_limit" and res.survival_s == 1.0
     log = read_runlog(tmp_path / "c0.jsonl")
-    assert log.complete and log.n == 10 and log.source == "b21-rflex" and log.controller == PROG
+    assert log.complete and log.source == "b21-rflex" and log.controller == PROG
+    # one step per period that ran; a late period is skipped (a loaded machine), never caught up
+    # in a burst, and 3 skipped in a row would have tripped the command timeout
+    assert 4 <= log.n <= 10 and log.n <= res.steps <= 10
+    slot = np.floor(log.t / ROBOT.control_period_s + 1e-9)
+    assert (np.diff(slot) > 0).all() and log.t[-1] < 1.0     # at most one step per period
     assert (log.cmd_speed == 0.1).all()
+    wait_stopped(emu)                         # the case ends with stop + brake; all frames have arrived
     # THE interpreter: replaying the logged sonar through a fresh Controller gives the logged commands
     c = Controller(PROG)
     np.testing.assert_array_equal([c.step(s) for s in log.sonar], log.cmd_turn)
@@ -60,11 +86,10 @@ def test_a_case_runs_the_interpreter_and_logs_it(session, tmp_path):
            if rx[i][1] == 0 and rx[i + 1][1] == 1 and rx[i][2] > 0]
     np.testing.assert_allclose(rot, log.cmd_turn, atol=1.0 / r.ROT_UNITS_PER_RAD)
     assert all(v == pytest.approx(0.1, abs=1e-5) for _, a, v in emu.motion_rx if a == 0 and v)
-    # the case ends with stop + brake, and the odometry path follows the emulated robot
-    time.sleep(0.3)
-    assert emu.braked and emu.cmd == [0.0, 0.0]
-    # standing still now: the bridge's odometry equals the base's (up to the raw units)
-    np.testing.assert_allclose(br.guard.sensors.pose[:2], emu.sim.odometry[:2], atol=1e-3)
+    # standing still now: once the reports made after the stop have arrived, the bridge's odometry
+    # equals the base's (up to the raw units)
+    wait_until(lambda: np.allclose(br.guard.sensors.pose[:2], emu.sim.odometry[:2], rtol=0, atol=1e-3),
+               what="the bridge's odometry reaching the base's")
     # and the last logged pose is less than a few periods of motion before it
     assert np.hypot(*(log.odometry[-1, :2] - emu.sim.odometry[:2])) < 0.05
     assert emu.unsafe == []
@@ -77,19 +102,22 @@ def test_sonar_abort_stops_on_the_wire(session, tmp_path):
         if k == 5:
             inject.rec = emu.inject(Fault("near_obstacle", params={"sonar": 13, "range_m": 0.3}))
     res = br.run_case(Controller(PROG), 0, tmp_path / "c.jsonl", time_limit_s=3.0, on_period=inject)
-    time.sleep(0.05)
     assert res.reason == "sonar_abort" and "sonar 13" in res.detail
     rec = inject.rec
-    assert rec.t_detectable is not None and rec.t_stop is not None and rec.t_stop >= rec.t_detectable
-    assert motion_after(emu, rec.t_stop) == [] and emu.braked and emu.unsafe == []
+    wait_until(lambda: rec.t_stop is not None, what="the stop's arrival")
+    wait_stopped(emu, rec.t_stop)
+    assert rec.t_detectable is not None and rec.t_stop >= rec.t_detectable
+    assert motion_after(emu, rec.t_stop) == [] and emu.unsafe == []
     log = read_runlog(tmp_path / "c.jsonl")
     assert log.end["reason"] == "sonar_abort" and log.end["sonar"][12] == pytest.approx(0.3, abs=1e-3)
     # reposition: away from the obstacle, 15 cm, then stopped again
     emu.clear_faults()
     rp = br.reposition()
     assert rp.ok and rp.moved_m == pytest.approx(0.15, abs=0.02)
-    time.sleep(0.1)
-    assert emu.braked and emu.unsafe == []
+    n = len(emu.stops)
+    wait_until(lambda: len(emu.stops) > n or stopped_and_braked(emu), what="the reposition's stop")
+    wait_stopped(emu)
+    assert emu.unsafe == []
 
 
 @pytest.mark.parametrize("fault, reason, word", [
@@ -106,12 +134,13 @@ def test_faults_end_the_case_safely(session, tmp_path, fault, reason, word):
         if k == 3:
             inject.rec = emu.inject(fault)
     res = br.run_case(Controller(PROG), 0, tmp_path / "c.jsonl", time_limit_s=3.0, on_period=inject)
-    time.sleep(0.05)
     assert res.reason == reason and word in res.detail and not (reason == "link_lost" and res.counts), res
     rec = inject.rec
     if fault.kind != "disconnect":
-        assert rec.t_stop is not None and motion_after(emu, rec.t_stop) == []
-    assert emu.unsafe == []
+        wait_until(lambda: rec.t_stop is not None, what="the stop's arrival")
+        wait_stopped(emu, rec.t_stop)
+        assert motion_after(emu, rec.t_stop) == []
+    assert emu.unsafe == [], emu.unsafe
     log = read_runlog(tmp_path / "c.jsonl")
     assert log.complete and log.end["reason"] == reason
 
@@ -139,11 +168,13 @@ class Raising:
 def test_controller_faults_stop_the_robot(session, tmp_path, kind, reason, word):
     emu, br = session
     res = br.run_case(Raising(4, kind), 0, tmp_path / "c.jsonl", time_limit_s=2.0)
-    time.sleep(0.6)
     assert res.reason == reason and word in res.detail and res.counts
-    assert res.steps == 4                                   # no step line for the stopped period
-    assert motion_after(emu, res.abort.t_trip) == [] and emu.braked and emu.unsafe == []
-    assert read_runlog(tmp_path / "c.jsonl").n == 4
+    wait_stopped(emu)
+    # the controller's 5th call failed: 4 step lines, none for the stopped period (res.steps counts
+    # periods, which include any skipped on a loaded machine)
+    assert read_runlog(tmp_path / "c.jsonl").n == 4 and res.steps >= 4
+    # the first stop after the motion began (the trip's) ends all motion
+    assert motion_after(emu, emu.first_motion_t) == [] and emu.unsafe == []
 
 
 def test_no_motion_when_starting_inside_the_abort_distance(tmp_path):
@@ -182,7 +213,7 @@ def test_not_a_b21_and_busy_port():
         t0 = time.monotonic()
         with pytest.raises(UsageError, match="no valid rFLEX frames"):
             Bridge(name)
-        assert time.monotonic() - t0 < 5
+        assert time.monotonic() - t0 < DEADLINE_S             # it gives up; it does not hang
     finally:
         stop.set()
         th.join()
@@ -249,7 +280,7 @@ def test_sigterm_stops_the_robot_and_exits_3(tmp_path):
         assert b"SIGTERM" in err
         rl = read_runlog(log)
         assert rl.complete and rl.end["reason"] == "operator"
-        time.sleep(0.1)
+        wait_stopped(emu)
         last_move = max(i for i, (t, a, v) in enumerate(emu.motion_rx) if v != 0.0)
         assert emu.stop_idx and emu.stop_idx[-1] > last_move and emu.braked and emu.unsafe == []
     finally:

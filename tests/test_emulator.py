@@ -29,6 +29,9 @@ def emu_port(request):
     emu.stop()
 
 
+DEADLINE_S = 20.0        # generous: conditions are waited for, never assumed after a fixed sleep
+
+
 def read_packets(port, seconds):
     fr = r.Framer()
     out = []
@@ -38,18 +41,45 @@ def read_packets(port, seconds):
     return out, fr
 
 
+def read_until(port, done, fr=None, timeout=DEADLINE_S):
+    """Read packets until ``done(packets, framer)`` holds; fails the test after ``timeout``."""
+    fr = fr or r.Framer()
+    out = []
+    t_end = time.monotonic() + timeout
+    while not done(out, fr):
+        assert time.monotonic() < t_end, f"condition not met within {timeout} s ({len(out)} packets)"
+        out += fr.feed(port.read(4096))
+    return out, fr
+
+
+def wait_until(cond, timeout=DEADLINE_S, what="condition"):
+    t_end = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < t_end, f"{what} not met within {timeout} s"
+        time.sleep(0.01)
+
+
+def sync(port, fr=None):
+    """Ask for a SYS_STATUS report and read up to it: everything after it was sent after this call."""
+    port.write(r.sys_status_request())
+    return read_until(port, lambda pk, f: any(p.port == r.SYS_PORT for p in pk), fr)
+
+
+def all_streams(reps):
+    ids = {i for s in reps if isinstance(s, r.SonarReport) for i, _ in s.readings}
+    return ({m.axis for m in reps if isinstance(m, r.MotReport)} == {0, 1}
+            and {d.address for d in reps if isinstance(d, r.DioReport)} == set(BUMPER_ADDRESSES)
+            and ids == {b * 16 + k for b in range(6) for k in range(4)})
+
+
 def test_nothing_is_reported_until_requested(emu_port):
     emu, port = emu_port
     pkts, _ = read_packets(port, 0.3)
     assert pkts == []
     port.write(r.odometry_request() + r.dio_request() + r.sonar_run(True))
-    pkts, fr = read_packets(port, 0.4)
+    pkts, fr = read_until(port, lambda pk, f: all_streams([r.parse(p) for p in pk]))
     reps = [r.parse(p) for p in pkts]
     assert fr.errors == 0
-    assert {m.axis for m in reps if isinstance(m, r.MotReport)} == {0, 1}
-    assert {d.address for d in reps if isinstance(d, r.DioReport)} == set(BUMPER_ADDRESSES)
-    ids = {i for s in reps if isinstance(s, r.SonarReport) for i, _ in s.readings}
-    assert ids == {b * 16 + k for b in range(6) for k in range(4)}
     # the ranges are the simulator's, from the transducer, 1476 per metre
     last = {}
     for s in reps:
@@ -65,18 +95,27 @@ def test_nothing_is_reported_until_requested(emu_port):
 def test_braked_base_does_not_move_and_motion_is_audited(emu_port):
     emu, port = emu_port
     port.write(r.odometry_request() + r.dio_request() + r.sonar_run(True))
-    time.sleep(0.3)
+    read_until(port, lambda pk, f: all_streams([r.parse(p) for p in pk]))
     p0 = emu.sim.pose
     port.write(r.velocity(0.1, 0.0))
-    time.sleep(0.3)
+    wait_until(lambda: emu.unsafe, what="the audit of motion while braked")
+    sync(port)
+    read_until(port, lambda pk, f: sum(p.port == r.MOT_PORT for p in pk) >= 8)   # >= 0.3 s emulated
     np.testing.assert_allclose(emu.sim.pose, p0)
-    assert emu.unsafe and "braked" in emu.unsafe[0][1]
+    assert "braked" in emu.unsafe[0][1]
     port.write(r.brake_release())
-    for _ in range(5):
+    wait_until(lambda: not emu.braked, what="brake release")
+    n0 = len(emu.motion_rx)
+    t_end = time.monotonic() + DEADLINE_S
+    while float(np.hypot(*(emu.sim.pose[:2] - p0[:2]))) <= 0.02:   # 0.1 m/s, a command each 0.1 s
+        assert time.monotonic() < t_end, "the released base did not move"
         port.write(r.velocity(0.1, 0.0))
         time.sleep(0.1)
+    port.write(r.stop())
+    wait_until(lambda: emu.stops and emu.stops[-1] > emu.motion_rx[n0][0], what="the stop")
     moved = float(np.hypot(*(emu.sim.pose[:2] - p0[:2])))
-    assert 0.02 < moved < 0.1
+    # no faster than commanded: at most 0.1 m/s x (emulated time from the first command to the stop + 1 step)
+    assert 0.02 < moved <= 0.1 * (emu.stops[-1] - emu.motion_rx[n0][0] + ROBOT.control_period_s) + 1e-3
 
 
 def test_firmware_failsafe_stops_a_silent_host():
@@ -85,8 +124,10 @@ def test_firmware_failsafe_stops_a_silent_host():
     try:
         with serial.serial_for_url(url, baudrate=115200, timeout=0.05) as port:
             port.write(r.brake_release() + r.velocity(0.1, 0.5))
-            time.sleep(0.6)
-            assert emu.cmd == [0.0, 0.0] and emu.failsafe_stops == 1
+            wait_until(lambda: emu.motion_rx, what="the motion command's arrival")
+            t_cmd = emu.motion_rx[-1][0]
+            wait_until(lambda: emu.failsafe_stops == 1, what="the failsafe")
+            assert emu.cmd == [0.0, 0.0] and emu.clock.now() - t_cmd > 0.2
     finally:
         emu.stop()
 
@@ -101,7 +142,7 @@ def test_bare_escape_and_out_of_range_commands_are_refused():
             body = bytes((r.MOT_PORT, 0, r.MOT_AXIS_SET_DIR, len(data))) + data
             port.write(b"\x1b\x02" + body + bytes((r.checksum(body),)) + b"\x1b\x03")
             port.write(r.axis_set_dir(0, r.m_to_raw(2.0), 51500, 30000))     # 2 m/s: not a B21
-            time.sleep(0.2)
+            sync(port)                                                      # both were handled
             assert emu.misparsed == 1 and emu.rejected == 1 and emu.cmd == [0.0, 0.0]
     finally:
         emu.stop()
@@ -113,10 +154,15 @@ def test_tcp_is_exclusive():
     host, port = url[len("socket://"):].split(":")
     try:
         a = socket.create_connection((host, int(port)))
-        time.sleep(0.1)
+        wait_until(lambda: emu._sock is not None, what="the first host's acceptance")
         b = socket.create_connection((host, int(port)))
-        b.settimeout(1.0)
+        b.settimeout(DEADLINE_S)
         assert b.recv(10) == b""                    # the second host is turned away
+        a.settimeout(DEADLINE_S)
+        a.sendall(r.sys_status_request())                   # ... and the first one still served
+        fr = r.Framer()
+        while not any(p.port == r.SYS_PORT for p in fr.feed(a.recv(4096))):
+            pass
         a.close()
         b.close()
     finally:
@@ -126,19 +172,23 @@ def test_tcp_is_exclusive():
 def test_faults_change_what_the_host_sees(emu_port):
     emu, port = emu_port
     port.write(r.odometry_request() + r.dio_request() + r.sonar_run(True))
-    read_packets(port, 0.2)
+    read_until(port, lambda pk, f: all_streams([r.parse(p) for p in pk]))
     emu.inject(Fault("stall", params={"stream": "sonar"}))
-    read_packets(port, 0.1)                    # frames already on their way
-    pkts, _ = read_packets(port, 0.3)
-    assert pkts and not any(p.port == r.SONAR_PORT for p in pkts)
+    sync(port)                                 # frames sent before the fault are read past
+    # at least 0.3 s of the emulator's own time (4 odometry reports at 100 ms, 2 axes each): no sonar
+    pkts, _ = read_until(port, lambda pk, f: sum(p.port == r.MOT_PORT for p in pk) >= 8)
+    assert not any(p.port == r.SONAR_PORT for p in pkts)
     emu.clear_faults()
+    read_until(port, lambda pk, f: any(p.port == r.SONAR_PORT for p in pk))     # and it resumes
     emu.inject(Fault("corrupt", params={"p": 0.2}))
-    _, fr = read_packets(port, 0.3)
-    assert fr.errors > 0
+    read_until(port, lambda pk, f: f.errors > 0)
     emu.clear_faults()
+    _, fr = sync(port)
+    pkts, _ = read_until(port, lambda pk, f: sum(p.port == r.MOT_PORT for p in pk) >= 8, fr)
+    assert not any(d.pressed for d in map(r.parse, pkts) if isinstance(d, r.DioReport))
     emu.inject(Fault("bump", params={"address": 0x47}))
-    pkts, _ = read_packets(port, 0.3)
-    assert any(d.address == 0x47 and d.pressed for d in map(r.parse, pkts) if isinstance(d, r.DioReport))
+    read_until(port, lambda pk, f: any(d.address == 0x47 and d.pressed for d in map(r.parse, pk)
+                                       if isinstance(d, r.DioReport)))
     emu.clear_faults()
     rec = emu.inject(Fault("disconnect"))
     assert rec.t_detectable is not None
@@ -153,9 +203,9 @@ def test_stall_gets_a_ground_truth_detection_time():
     try:
         with serial.serial_for_url(url, baudrate=115200, timeout=0.05) as port:
             port.write(r.odometry_request() + r.dio_request() + r.sonar_run(True))
-            read_packets(port, 0.3)
+            read_until(port, lambda pk, f: all_streams([r.parse(p) for p in pk]))
             rec = emu.inject(Fault("stall", params={"stream": "odometry"}))
-            read_packets(port, 0.6)
+            read_until(port, lambda pk, f: rec.t_detectable is not None)
             last_odo = float(np.min(emu.last_odo))   # the older axis
             assert rec.t_detectable == pytest.approx(last_odo + 0.35, abs=1e-9)
     finally:
