@@ -190,7 +190,7 @@ def plot(doc, data, evolved, png, tlim):
     from gprobot.sim.simulator import Simulator
     robot = RobotConfig() if tlim is None else RobotConfig(time_limit_s=tlim)
     sim = Simulator("corridor", cases=3, robot=robot, threads=1)
-    fig = plt.figure(figsize=(15, 4.6))
+    fig = plt.figure(figsize=(15, 5.2))
     gs = fig.add_gridspec(1, 3, width_ratios=[1.5, 1, 1])
     ax = fig.add_subplot(gs[0])
     trs = sim.trajectories(doc["best"]["program"])
@@ -217,7 +217,7 @@ def plot(doc, data, evolved, png, tlim):
     ax.set_xlabel("size (nodes)")
     ax.set_ylabel("raw fitness (mean of 3 cases; minimised)")
     ax.set_title(f"{len(data['raw'])} random individuals", fontsize=9)
-    ax.legend(fontsize=6, loc="lower left")
+    ax.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2)
     ax = fig.add_subplot(gs[2])
     ms = data["survival_s"].mean(axis=1)
     mr = data["rs"].mean(axis=1)
