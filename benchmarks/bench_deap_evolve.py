@@ -196,12 +196,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--generations", type=int, default=3)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--full-generations", type=int, default=50,
+                    help="also time one whole gprobot run of this many generations (0: skip)")
     args = ap.parse_args()
     print(f"load average {os.getloadavg()}, {os.cpu_count()} cores")
     g_wall, g_steps = gprobot_run(args.generations, args.seed, None)
     g1_wall, g1_steps = gprobot_run(args.generations, args.seed, 1)
+    c0 = time.process_time()
     d_wall, d_steps = deap_run(args.generations, args.seed)
-    full_wall, full_steps = gprobot_run(50, args.seed, None)
+    d_cpu = time.process_time() - c0
     per_g = g_wall / g_steps
     per_g1 = g1_wall / g1_steps
     per_d = d_wall / d_steps
@@ -211,8 +214,12 @@ def main() -> None:
     print(f"  DEAP-style, 1 core : {d_wall:8.2f} s, {d_steps:9d} steps, {per_d * 1e6:8.2f} us/step")
     print(f"  ratio per step: DEAP / gprobot(1 thread) = {per_d / per_g1:.1f}x, "
           f"DEAP / gprobot(all cores) = {per_d / per_g:.1f}x")
-    print(f"full default run (50 generations): gprobot {full_wall:.1f} s ({full_steps} steps); "
-          f"DEAP-style extrapolated {full_steps * per_d:.0f} s")
+    print(f"  DEAP-style CPU time {d_cpu:.2f} s ({d_cpu / d_steps * 1e6:.2f} us/step per CPU second)")
+    if args.full_generations:
+        full_wall, full_steps = gprobot_run(args.full_generations, args.seed, None)
+        print(f"full run ({args.full_generations} generations): gprobot {full_wall:.1f} s ({full_steps} steps); "
+              f"DEAP-style extrapolated {full_steps * per_d:.0f} s ({full_steps * per_d / full_wall:.0f}x)")
+    print(f"load average after: {os.getloadavg()}")
 
 
 if __name__ == "__main__":
