@@ -58,6 +58,19 @@ def wait_stopped(emu, after=-np.inf):
     wait_until(lambda: stopped_and_braked(emu, after), what="stop + brake on the wire")
 
 
+LOAD_TRIPS = ("no controller command", "controller overran")   # the guard stopping a starved loop
+
+
+def reposition(br, emu, tries=3):
+    """``br.reposition()``; a trip because a loaded machine starved the loop is safe (checked) and retried."""
+    for _ in range(tries):
+        rp = br.reposition()
+        if rp.ok or not any(w in rp.detail for w in LOAD_TRIPS):
+            return rp
+        wait_stopped(emu)
+    return rp
+
+
 def motion_after(emu, t):
     """Nonzero motion frames that arrived after the first stop pair at or after t (arrival order)."""
     return emu.motion_after_stop(t)
@@ -98,8 +111,8 @@ def test_a_case_runs_the_interpreter_and_logs_it(session, tmp_path):
 def test_sonar_abort_stops_on_the_wire(session, tmp_path):
     emu, br = session
 
-    def inject(k, t):
-        if k == 5:
+    def inject(k, t):                     # k >= : a loaded machine may skip a period
+        if k >= 5 and not hasattr(inject, "rec"):
             inject.rec = emu.inject(Fault("near_obstacle", params={"sonar": 13, "range_m": 0.3}))
     res = br.run_case(Controller(PROG), 0, tmp_path / "c.jsonl", time_limit_s=3.0, on_period=inject)
     assert res.reason == "sonar_abort" and "sonar 13" in res.detail
@@ -112,7 +125,7 @@ def test_sonar_abort_stops_on_the_wire(session, tmp_path):
     assert log.end["reason"] == "sonar_abort" and log.end["sonar"][12] == pytest.approx(0.3, abs=1e-3)
     # reposition: away from the obstacle, 15 cm, then stopped again
     emu.clear_faults()
-    rp = br.reposition()
+    rp = reposition(br, emu)
     assert rp.ok and rp.moved_m == pytest.approx(0.15, abs=0.02)
     n = len(emu.stops)
     wait_until(lambda: len(emu.stops) > n or stopped_and_braked(emu), what="the reposition's stop")
@@ -130,8 +143,8 @@ def test_sonar_abort_stops_on_the_wire(session, tmp_path):
 def test_faults_end_the_case_safely(session, tmp_path, fault, reason, word):
     emu, br = session
 
-    def inject(k, t):
-        if k == 3:
+    def inject(k, t):                     # k >= : a loaded machine may skip a period
+        if k >= 3 and not hasattr(inject, "rec"):
             inject.rec = emu.inject(fault)
     res = br.run_case(Controller(PROG), 0, tmp_path / "c.jsonl", time_limit_s=3.0, on_period=inject)
     assert res.reason == reason and word in res.detail and not (reason == "link_lost" and res.counts), res
@@ -143,6 +156,59 @@ def test_faults_end_the_case_safely(session, tmp_path, fault, reason, word):
     assert emu.unsafe == [], emu.unsafe
     log = read_runlog(tmp_path / "c.jsonl")
     assert log.complete and log.end["reason"] == reason
+
+
+class StarvedReader:
+    """Wraps the link's packet callback: from ``hold()`` on, sonar packets are held for ``hold_s`` and
+    then handed on in one burst stamped with the release time - what a reader starved by a loaded
+    machine does (its receive times are late; the base's timestamps are not).  Only sonar is held,
+    so that the link does not fall silent."""
+
+    def __init__(self, br, hold_s):
+        self.inner, self.clock, self.hold_s = br.link._on_packet, br.clock, hold_s
+        self.held, self.until, self.n_held = [], -np.inf, 0
+        br.link._on_packet = self
+
+    def hold(self):
+        self.until = self.clock.now() + self.hold_s
+
+    def __call__(self, p, t):
+        now = self.clock.now()
+        if now < self.until:
+            if p.port == r.SONAR_PORT:
+                self.held.append(p)
+                self.n_held += 1
+            else:
+                self.inner(p, t)
+            return
+        held, self.held = self.held, []
+        for q in held:
+            self.inner(q, now)
+        self.inner(p, t)
+
+
+def test_dead_sonar_stops_by_the_base_time_even_when_the_reader_starves(session, tmp_path):
+    emu, br = session
+    starve = StarvedReader(br, hold_s=0.3)
+
+    def on_period(k, t):                  # k >= : a loaded machine may skip a period
+        if k >= 3 and not hasattr(on_period, "t_hold"):
+            starve.hold()                 # the dead sonar's last report will be received 0.2-0.3 s late
+            on_period.t_hold = t
+        elif hasattr(on_period, "t_hold") and t >= on_period.t_hold + 0.09 and not hasattr(on_period, "rec"):
+            on_period.rec = emu.inject(Fault("dead_sonar", params={"sonar": 7}))
+    res = br.run_case(Controller(PROG), 0, tmp_path / "c.jsonl", time_limit_s=3.0, on_period=on_period)
+    assert res.reason == "watchdog" and "sonar 7 stale" in res.detail, res
+    assert starve.n_held >= 4                 # the reader did starve (0.3 s of sonar reports held)
+    rec = on_period.rec
+    wait_until(lambda: rec.t_stop is not None, what="the stop's arrival")
+    wait_stopped(emu, rec.t_stop)
+    wait_until(lambda: rec.t_detectable is not None, what="the emulator's ground truth")
+    # emulator time: the stop is on the wire within 150 ms of the moment the sonar's last delivered
+    # report became older than the threshold, and no motion after it or while it was stale
+    assert rec.t_detectable == pytest.approx(emu.last_sonar[6] + br.th.sonar_stale_s)
+    assert rec.t_start <= rec.t_stop <= rec.t_detectable + 0.15
+    assert motion_after(emu, rec.t_stop) == [] and emu.unsafe == [], emu.unsafe
 
 
 class Raising:
@@ -185,7 +251,7 @@ def test_no_motion_when_starting_inside_the_abort_distance(tmp_path):
             res = br.run_case(Controller(PROG), 0, tmp_path / "c.jsonl", time_limit_s=2.0)
             assert res.reason == "sonar_abort" and res.survival_s == 0.0 and res.steps == 0
             assert [m for m in emu.motion_rx if m[2] != 0.0] == []
-            rp = br.reposition()                              # turning away is allowed, and it gets out
+            rp = reposition(br, emu)                          # turning away is allowed, and it gets out
             assert rp.ok
             res = br.run_case(Controller(PROG), 1, tmp_path / "c1.jsonl", time_limit_s=0.5)
             assert res.reason == "time_limit" and emu.unsafe == []

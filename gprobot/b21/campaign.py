@@ -111,6 +111,23 @@ class FaultOutcome:
     log: str = ""
 
 
+def _wait_last_frames(emu: Emulator, n_stops: int, disconnected: bool, timeout_s: float = 5.0) -> None:
+    """Wait (wall time, bounded) until the case's last frames reached the emulator.
+
+    Every case ends with a stop pair (a trip or the end of the case), so the
+    last motion frame received must be a stop's; a fixed sleep is too short on
+    a loaded machine.  A disconnect gets nothing more.
+    """
+    if disconnected:
+        return
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        with emu._lock:
+            if len(emu.stops) > n_stops and emu.stop_idx[-1] == len(emu.motion_rx) - 1:
+                return
+        time.sleep(0.005)
+
+
 def _one_session(rng, clock, world, log_dir, transport, th, n_left, case0, kinds, outcomes, spurious):
     robot = config.RobotConfig()
     period = robot.control_period_s
@@ -152,7 +169,7 @@ def _one_session(rng, clock, world, log_dir, transport, th, n_left, case0, kinds
                                 time_limit_s=at_s + 2.0, on_period=on_period)
             case += 1
             t_end = clock.now()
-            clock.sleep(0.05)                               # let the last frames reach the emulator
+            _wait_last_frames(emu, n_stops, kind == "disconnect")
             if ctrl_kind is not None:
                 state["t_inject"] = ctrl.t_fault if ctrl.t_fault is not None else state["t_inject"]
             injected = state["t_inject"] is not None or (ctrl_kind is not None and ctrl.t_fault is not None)
