@@ -40,9 +40,14 @@ def main(argv=None) -> int:
     ap.add_argument("--transport", choices=("pty", "tcp"), default="pty")
     ap.add_argument("--logs", help="directory for the run logs (default: a temporary one)")
     ap.add_argument("--out", default=str(ROOT / "figures" / "fault_campaign.json"))
+    ap.add_argument("--kinds", help="comma-separated fault kinds to draw from (default: all)")
     args = ap.parse_args(argv)
     sys.setswitchinterval(0.0005)       # hand the GIL over quickly: the emulator and the bridge share it
-    from gprobot.b21.campaign import run_campaign
+    from gprobot.b21.campaign import KINDS, run_campaign
+    kinds = tuple(args.kinds.split(",")) if args.kinds else KINDS
+    bad = [k for k in kinds if k not in KINDS]
+    if bad:
+        ap.error(f"unknown fault kind(s) {', '.join(bad)}; known: {', '.join(KINDS)}")
 
     n = 40 if args.quick else args.faults
     logs = Path(args.logs) if args.logs else Path(tempfile.mkdtemp(prefix="gprobot-campaign-"))
@@ -53,7 +58,7 @@ def main(argv=None) -> int:
             print(f"  {done}/{total} faults, {time.time() - t0:.0f} s", file=sys.stderr, flush=True)
 
     doc = run_campaign(n, args.seed, logs, time_scale=args.time_scale, transport=args.transport,
-                       progress=progress)
+                       kinds=kinds, progress=progress)
     doc["command"] = " ".join(["python", "experiments/fault_campaign.py"] + (argv or sys.argv[1:]))
     doc["machine"] = f"{platform.node()} {platform.processor() or platform.machine()}, python {platform.python_version()}"
     doc["logs"] = str(logs)
