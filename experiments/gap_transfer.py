@@ -185,34 +185,89 @@ def summarise(reality: dict, diag: dict, nominal: list, corrected: list, T: floa
                 "mean_survival_s": float(np.mean(surv)), "per_run_mean_survival_s": [float(np.mean(s)) for s in surv],
                 "own_sim_survived_per_run": own, "best": [r["best"] for r in runs]}
     a, b = side(nominal, "nominal"), side(corrected, "corrected")
-    p_pool = fisher_two_sided(b["survived"], b["tests"] - b["survived"], a["survived"], a["tests"] - a["survived"])
-    p_run = permutation_two_sided(b["per_run_survived"], a["per_run_survived"])
     truth_names = sorted(e.name for e in reality["effects"])
-    diag_names = sorted(e["name"] for e in diag["diagnosed"])
-    if a["survived"] >= 0.9 * a["tests"]:
-        finding = ("no help needed: the nominal-evolved controllers already survive this pseudo-reality "
-                   "(the gap does not matter for behaviour)")
-    elif b["survived"] != a["survived"] and max(p_pool, p_run) < 0.05:
-        finding = "corrected simulator transfers " + ("better" if b["survived"] > a["survived"] else "WORSE")
-    elif b["survived"] != a["survived"] and p_pool < 0.05:
-        finding = (("better" if b["survived"] > a["survived"] else "worse") + " on the pooled test runs, but not "
-                   "significant per GP run (the run is the unit of replication)")
+    diag = {k: v for k, v in diag.items() if not k.endswith("_s")}       # timings go to doc["timing"]
+    row = {"reality": reality["spec"], "truth_effects": truth_names, "diagnosis": diag,
+           "diagnosed_right": truth_names == sorted(e["name"] for e in diag["diagnosed"]),
+           "nominal": a, "corrected": b}
+    return {**row, **judge(row)}
+
+
+def judge(row: dict) -> dict:
+    """The tests and the verdict of one pseudo-reality, from its survival counts alone.
+
+    ``nominal_transfer_loss``: the nominal-evolved bests in their own (nominal)
+    simulator against the pseudo-reality, same test poses: when the reality
+    costs them nothing, there is no gap in behaviour for a corrected simulator
+    to close.
+    """
+    a, b = row["nominal"], row["corrected"]
+    n = a["tests"]
+    p_pool = fisher_two_sided(b["survived"], n - b["survived"], a["survived"], n - a["survived"])
+    p_run = permutation_two_sided(b["per_run_survived"], a["per_run_survived"])
+    runs = len(a["per_run_survived"])
+    p8 = fisher_two_sided(b["runs_with_8_of_10"], runs - b["runs_with_8_of_10"],
+                          a["runs_with_8_of_10"], runs - a["runs_with_8_of_10"])
+    own = sum(a["own_sim_survived_per_run"])
+    p_loss = fisher_two_sided(own, n - own, a["survived"], n - a["survived"])
+    loss = {"own_sim_survived": own, "reality_survived": a["survived"], "tests": n, "fisher_p": p_loss}
+    diag_names = [e["name"] for e in row["diagnosis"]["diagnosed"]]
+    better = "better" if b["survived"] > a["survived"] else "WORSE"
+    if max(p_pool, p_run) < 0.05:
+        finding = f"corrected simulator transfers {better}"
+    elif p_pool < 0.05:
+        finding = (f"{better.lower()} on the pooled test runs, but not significant per GP run "
+                   "(the run is the unit of replication)")
+    elif p_loss >= 0.05 and a["survived"] >= own - 0.1 * n:
+        finding = (f"no help needed: the nominal-evolved bests survive this pseudo-reality as often as their own "
+                   f"simulator ({a['survived']}/{n} against {own}/{n}): the gap does not matter for behaviour")
     elif not diag_names:
         finding = "no difference expected: the diagnosis found no effect, so corrected = nominal"
-    elif sum(b["own_sim_survived_per_run"]) < 0.5 * b["tests"]:
-        finding = ("no significant difference: evolution in the corrected simulator rarely found controllers "
-                   "that survive even there (harder task, small GP budget)")
+    elif sum(b["own_sim_survived_per_run"]) < 0.5 * n:
+        finding = (f"no significant difference: the reality costs the nominal bests {own - a['survived']} of {n} "
+                   f"survivals, but evolution in the corrected simulator rarely found controllers that survive even "
+                   f"there ({sum(b['own_sim_survived_per_run'])}/{n}: a harder task for a small GP budget)")
     else:
         finding = "no significant difference"
-    diag = {k: v for k, v in diag.items() if not k.endswith("_s")}       # timings go to doc["timing"]
-    return {"reality": reality["spec"], "truth_effects": truth_names, "diagnosis": diag,
-            "diagnosed_right": truth_names == diag_names, "nominal": a, "corrected": b,
-            "fisher_p_pooled": p_pool, "permutation_p_per_run": p_run, "finding": finding}
+    return {"fisher_p_pooled": p_pool, "permutation_p_per_run": p_run, "fisher_p_runs_8_of_10": p8,
+            "nominal_transfer_loss": loss, "finding": finding}
+
+
+def rescore(path: Path) -> int:
+    """Recompute the tests and verdicts of a saved JSON (no new runs) and redo its figure."""
+    import json
+    doc = json.loads(path.read_text())
+    for k in ("schema", "environment", "code_fingerprint"):
+        doc.pop(k, None)
+    doc["settings"].setdefault("quick", False)
+    rows = []
+    for r in doc["realities"]:
+        r["diagnosis"] = {k: v for k, v in r["diagnosis"].items() if not k.endswith("_s")}
+        rows.append({**r, **judge(r)})
+    doc["realities"] = rows
+    doc["rescored_by"] = _common.command_line()
+    _common.write_json(path, doc)
+    figure(rows, doc["settings"], path.with_suffix(".png"))
+    report(rows, doc["elapsed_s"], doc["timing"]["evolve_s_median"])
+    return 0
+
+
+def report(rows, elapsed, median_s) -> None:
+    for r in rows:
+        n, c = r["nominal"], r["corrected"]
+        print(f"{r['reality']:<48} diagnosed {r['diagnosis']['spec'] or '-':<44} nominal {n['survived']:>3}/{n['tests']} "
+              f"({n['mean_survival_s']:.0f} s)  corrected {c['survived']:>3}/{c['tests']} ({c['mean_survival_s']:.0f} s)  "
+              f"Fisher p={r['fisher_p_pooled']:.3g}  per-run p={r['permutation_p_per_run']:.3g}  {r['finding']}")
+    print(f"elapsed {elapsed:.0f} s; GP run median {median_s:.1f} s")
 
 
 def main(argv=None) -> int:
     ap = _common.parser(__doc__.splitlines()[0])
+    ap.add_argument("--rescore", type=Path, default=None, metavar="JSON",
+                    help="recompute the tests and verdicts of a saved gap_transfer.json (no new runs)")
     a = ap.parse_args(argv)
+    if a.rescore:
+        return rescore(a.rescore)
     st = settings(a.quick)
     T = st["time_limit_s"]
     reals = realities(a.quick, a.seed)
@@ -261,19 +316,14 @@ def main(argv=None) -> int:
     name = "gap_transfer_quick" if a.quick else "gap_transfer"
     _common.write_json(a.out / f"{name}.json", doc)
     figure(rows, st, a.out / f"{name}.png")
-    for r in rows:
-        n, c = r["nominal"], r["corrected"]
-        print(f"{r['reality']:<48} diagnosed {r['diagnosis']['spec'] or '-':<44} nominal {n['survived']:>3}/{n['tests']} "
-              f"({n['mean_survival_s']:.0f} s)  corrected {c['survived']:>3}/{c['tests']} ({c['mean_survival_s']:.0f} s)  "
-              f"Fisher p={r['fisher_p_pooled']:.3g}  per-run p={r['permutation_p_per_run']:.3g}  {r['finding']}")
-    print(f"elapsed {elapsed:.0f} s; GP run median {np.median(evolve_s):.1f} s")
+    report(rows, elapsed, float(np.median(evolve_s)))
     return 0
 
 
 def figure(rows: list[dict], st: dict, path: Path) -> None:
     from gprobot import plot
     plt = plot.plt
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.6))
     x = np.arange(len(rows))
     for j, (lab, col) in enumerate((("nominal", "tab:gray"), ("corrected", "tab:blue"))):
         frac = np.array([r[lab]["survived"] / r[lab]["tests"] for r in rows])
@@ -288,20 +338,21 @@ def figure(rows: list[dict], st: dict, path: Path) -> None:
             ax2.scatter(np.full(len(r[lab]["per_run_mean_survival_s"]), xx[i]),
                         r[lab]["per_run_mean_survival_s"], s=12, color=col, alpha=0.7)
         ax2.bar(xx, [r[lab]["mean_survival_s"] for r in rows], 0.36, color=col, alpha=0.35)
-    labels = [r["reality"].replace(";", "\n").replace(",", ",\n") for r in rows]
+    labels = [r["reality"].replace(";", "\n+ ").replace(":", "\n").replace(",decay_per_min=0", "").replace(",", "\n")
+              for r in rows]
     for ax in (ax1, ax2):
         ax.set_xticks(x, labels, fontsize=6)
     for i, r in enumerate(rows):
         ax1.text(i, 103, f"p={min(r['fisher_p_pooled'], 1):.2g}\nrun p={r['permutation_p_per_run']:.2g}",
                  ha="center", fontsize=6)
-    ax1.set_ylim(0, 118)
+    ax1.set_ylim(0, 132)
     ax1.set_ylabel("test runs survived in pseudo-reality (%)")
-    ax1.legend(fontsize=7, loc="lower right")
     ax1.set_title(f"Best of each GP run, {TEST_RUNS} tests each (dots: per run; bars: Wilson 95 %)", fontsize=8)
     ax2.set_ylabel("mean survival time (s)")
     ax2.axhline(st["time_limit_s"], color="k", lw=0.5, ls="--")
     ax2.set_title(f"pop {st['population']}, {st['generations']} gen, {st['cases']} cases x {st['time_limit_s']:.0f} s, "
                   f"{st['seeds']} seeds", fontsize=8)
+    ax1.legend(loc="upper center", ncol=2, fontsize=7)
     fig.tight_layout()
     plot.save(fig, path)
 
