@@ -190,14 +190,26 @@ class StarvedReader:
 def test_dead_sonar_stops_by_the_base_time_even_when_the_reader_starves(session, tmp_path):
     emu, br = session
     starve = StarvedReader(br, hold_s=0.3)
+    for attempt in range(3):
 
-    def on_period(k, t):                  # k >= : a loaded machine may skip a period
-        if k >= 3 and not hasattr(on_period, "t_hold"):
-            starve.hold()                 # the dead sonar's last report will be received 0.2-0.3 s late
-            on_period.t_hold = t
-        elif hasattr(on_period, "t_hold") and t >= on_period.t_hold + 0.09 and not hasattr(on_period, "rec"):
-            on_period.rec = emu.inject(Fault("dead_sonar", params={"sonar": 7}))
-    res = br.run_case(Controller(PROG), 0, tmp_path / "c.jsonl", time_limit_s=3.0, on_period=on_period)
+        def on_period(k, t):              # k >= : a loaded machine may skip a period
+            if k >= 3 and not hasattr(on_period, "t_hold"):
+                starve.hold()             # the dead sonar's last report will be received 0.2-0.3 s late
+                on_period.t_hold = t
+            elif hasattr(on_period, "t_hold") and t >= on_period.t_hold + 0.09 and not hasattr(on_period, "rec"):
+                on_period.rec = emu.inject(Fault("dead_sonar", params={"sonar": 7}))
+        res = br.run_case(Controller(PROG), 0, tmp_path / f"c{attempt}.jsonl", time_limit_s=3.0,
+                          on_period=on_period)
+        if hasattr(on_period, "rec") and not (res.reason == "watchdog" and "stale" in res.detail
+                                              and "sonar 7" not in res.detail) \
+                and not any(w in res.detail for w in LOAD_TRIPS):
+            break
+        # real load on top of the 0.3 s hold made other data stale first (a correct, safe trip):
+        # check it stopped, then try again
+        wait_stopped(emu)
+        assert emu.unsafe == [], emu.unsafe
+        emu.clear_faults()
+        wait_until(lambda: br.guard.stale(br.clock.now()) is None, what="fresh data again")
     assert res.reason == "watchdog" and "sonar 7 stale" in res.detail, res
     assert starve.n_held >= 4                 # the reader did starve (0.3 s of sonar reports held)
     rec = on_period.rec
