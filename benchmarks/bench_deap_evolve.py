@@ -20,14 +20,12 @@ of steps gprobot's full run simulates.  Not a test.
 from __future__ import annotations
 
 import argparse
-import math
 import operator
 import os
 import random
 import time
 from functools import partial
 
-import numba
 import numpy as np
 from deap import base, creator, gp, tools
 

@@ -19,7 +19,6 @@ import argparse
 import os
 import platform
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -32,6 +31,7 @@ import numpy as np
 from gprobot import evolve, tree
 from gprobot.config import RobotConfig
 from gprobot.interpreter import execute
+from machine import cpu_name  # noqa: E402  (benchmarks/machine.py)
 
 W = RobotConfig().turn_rate_rps
 
@@ -127,15 +127,6 @@ def run_deap(routines, robot, sonars):
     return turns
 
 
-def machine() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-        name = next(line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("Model name"))
-    except Exception:
-        name = platform.processor() or "unknown CPU"
-    return name
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trees", type=int, default=1000)
@@ -167,7 +158,7 @@ def main(argv=None) -> int:
     rate = nodes / t_med
     cpu_rate = nodes / statistics.median(cpu)
     steps = len(pop) * len(sonars)
-    print(f"machine: {machine()}; numba {numba.__version__}, numpy {np.__version__}, "
+    print(f"machine: {cpu_name()}; numba {numba.__version__}, numpy {np.__version__}, "
           f"python {platform.python_version()}; numba threads: {numba.get_num_threads()}; "
           f"load average before/after: {load0:.2f} / {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
     print(f"population: {len(pop)} trees (ramped half-and-half 2..6), mean size {pop.sizes().mean():.1f} nodes, "

@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -24,12 +22,13 @@ from pathlib import Path
 import numba
 import numpy as np
 import shapely
-from shapely.geometry import Point, box
+from shapely.geometry import box
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout
 
 from gprobot.sim import raycast as rc  # noqa: E402
 from gprobot.sim.world import load_world, make_arrays  # noqa: E402
+from machine import cpu_name  # noqa: E402  (benchmarks/machine.py)
 
 RADIUS_M = 0.267
 MAX_T_M = 5.0 + RADIUS_M
@@ -123,17 +122,6 @@ def with_boxes(world, n_boxes: int, rng):
     allsegs = np.vstack(segs)
     freeb = free.difference(shapely.unary_union(boxes)) if boxes else free
     return make_arrays(allsegs, bounds=free.bounds, free=freeb), freeb, len(allsegs)
-
-
-def cpu_name() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-        for line in out.splitlines():
-            if line.startswith("Model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 SWEEP_CELLS_M = (0.25, 0.35, 0.5, 0.75, 1.0, 1.5)

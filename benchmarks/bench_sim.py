@@ -15,31 +15,18 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import resource
 import statistics
-import subprocess
 import time
 
 import numba
-import numpy as np
 
 from gprobot import evolve, tree
 from gprobot.config import GPConfig
 from gprobot.sim.simulator import Simulator
+from machine import cpu_name  # noqa: E402  (benchmarks/machine.py)
 
 FOLLOWER = "(IFLTE FR FL TL TR)"
-
-
-def cpu_name() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-        for line in out.splitlines():
-            if line.startswith("Model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def real_time_factor(env: str, program: str, repeats: int) -> tuple[float, float]:

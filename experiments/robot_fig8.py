@@ -48,7 +48,6 @@ def main(argv=None) -> int:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
     from gprobot.b21.bridge import Bridge
     from gprobot.b21.emulator import Emulator

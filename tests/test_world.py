@@ -5,12 +5,10 @@ import copy
 import hashlib
 import json
 import math
-import os
 from pathlib import Path
 
 import numpy as np
 import pytest
-import shapely
 from shapely.geometry import Point
 
 from gprobot.errors import UsageError

@@ -50,7 +50,7 @@ def _check_resume_alone(args, parser_defaults) -> None:
         raise UsageError(f"--resume continues a run with its stored settings; do not also give {', '.join(given)}")
 
 
-def _settings_from(args) -> tuple[dict, "GPConfig", int]:  # noqa: F821
+def _settings_from(args) -> tuple:
     from ..config import GPConfig
     from ..sim.effects import format_spec, parse_spec
     from ..errors import UsageError
