@@ -115,16 +115,19 @@ def _wait_last_frames(emu: Emulator, n_stops: int, disconnected: bool, timeout_s
     """Wait (wall time, bounded) until the case's last frames reached the emulator.
 
     Every case ends with a stop pair (a trip or the end of the case), so the
-    last motion frame received must be a stop's; a fixed sleep is too short on
-    a loaded machine.  A disconnect gets nothing more.
+    last motion frame received must be a stop's; then two more emulator ticks,
+    so that its ground truth (``t_detectable``) has caught up with a guard that
+    stopped a few ms before the emulator's own tick saw the fault.  A fixed
+    sleep is too short on a loaded machine.  A disconnect gets no frames.
     """
-    if disconnected:
-        return
     t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
+    while not disconnected and time.monotonic() < t_end:
         with emu._lock:
             if len(emu.stops) > n_stops and emu.stop_idx[-1] == len(emu.motion_rx) - 1:
-                return
+                break
+        time.sleep(0.005)
+    ticks = emu.ticks
+    while emu.ticks < ticks + 2 and time.monotonic() < t_end:
         time.sleep(0.005)
 
 

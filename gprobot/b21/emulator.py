@@ -137,6 +137,7 @@ class Emulator:
         self._sonar_now = self.sim.sonar()
         self._contact = self.sim.contact()
         self._next_step = 0.0
+        self.ticks = 0                         # loop ticks done (a tick also updates the ground truth)
 
     # -- lifecycle ------------------------------------------------------------------
     def start(self) -> str:
@@ -281,6 +282,7 @@ class Emulator:
                     self._next_step += period
                 self._reports(now)
                 self._ground_truth(now)
+                self.ticks += 1
 
     def _fd(self):
         if not self._conn_ok:
