@@ -254,3 +254,9 @@ def test_fitness_seam_caches_programs_without_changing_results(corridor):
     assert np.array_equal(first.raw, direct.raw)
     assert np.array_equal(again.raw, np.concatenate([direct.raw[::-1], direct.raw[:3]]))
     assert np.array_equal(first.extras["success"], direct.success)
+
+
+def test_unbalanced_turning_uses_the_robots_own_turn_rate(corridor):
+    slow = Simulator(corridor.world, 1, robot=RobotConfig(turn_rate_rps=20.0 * DEG))
+    res = slow.evaluate_cases(tree.Population.from_sexprs(["TL"]))
+    assert res.unbalanced_turning[0, 0] == pytest.approx(1.0)

@@ -37,24 +37,22 @@ def parse_program(text: str, origin: str = "program"):
         raise UsageError(f"{origin}: {exc}") from None
 
 
-def positive_int(value: str) -> int:
+def _int_at_least(value: str, least: int, what: str) -> int:
     try:
         n = int(value)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value!r}")
+        n = least - 1
+    if n < least:
+        raise argparse.ArgumentTypeError(f"expected {what}, got {value!r}")
     return n
+
+
+def positive_int(value: str) -> int:
+    return _int_at_least(value, 1, "a positive integer")
 
 
 def seed_int(value: str) -> int:
-    try:
-        n = int(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer seed, got {value!r}") from None
-    if n < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer seed, got {value!r}")
-    return n
+    return _int_at_least(value, 0, "a non-negative integer seed")
 
 
 def load_world_or_fail(name: str):

@@ -21,6 +21,7 @@ def evaluate(program_text: str, env: str = "corridor", cases: int = 3, fitness: 
     """Evaluate one program; returns (document, simulator, trajectories)."""
     from ..errors import UsageError
     from ..sim.effects import format_spec
+    from ..sim.fitness import unbalanced_turning
     from ..sim.simulator import Simulator
 
     prog = common.parse_program(program_text)
@@ -34,7 +35,7 @@ def evaluate(program_text: str, env: str = "corridor", cases: int = 3, fitness: 
     w = sim.robot.turn_rate_rps
     per_case = []
     for c, tr in enumerate(trs):
-        rs = 0.0 if tr.survival_s <= 0 else min(abs(tr.rotation_sum_rad) / (w * tr.survival_s), 1.0)
+        rs = float(unbalanced_turning(tr.survival_s, tr.rotation_sum_rad, w))
         per_case.append({"case": c, "start_pose": [float(v) for v in tr.start_pose],
                          "survival_s": round(tr.survival_s, 6), "R_s": rs, "raw": tr.raw,
                          "reason": tr.reason, "survived": tr.reason == "time_limit",

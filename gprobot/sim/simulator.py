@@ -47,6 +47,7 @@ class CaseResults:
     reason: np.ndarray          # (n, C) int8: kernel.REASON_*
     raw_case: np.ndarray        # (n, C)
     time_limit_s: float
+    turn_rate_rps: float        # the robot's turn rate w, for R_s
 
     @property
     def raw(self) -> np.ndarray:
@@ -60,7 +61,7 @@ class CaseResults:
     @property
     def unbalanced_turning(self) -> np.ndarray:
         t = np.where(self.survival_s > 0, self.survival_s, np.inf)
-        return np.minimum(np.abs(self.rotation_sum_rad) / (RobotConfig().turn_rate_rps * t), 1.0)
+        return np.minimum(np.abs(self.rotation_sum_rad) / (self.turn_rate_rps * t), 1.0)
 
 
 @dataclass(frozen=True)
@@ -137,7 +138,7 @@ class Simulator:
                                       self.seed, self.kind, survival, rotation, reason, raw)
             finally:
                 numba.set_num_threads(old)
-        return CaseResults(survival, rotation, reason, raw, self.robot.time_limit_s)
+        return CaseResults(survival, rotation, reason, raw, self.robot.time_limit_s, self.robot.turn_rate_rps)
 
     #: results kept for programs seen before (a run re-evaluates its reproduced individuals)
     CACHE_SIZE = 200_000
