@@ -181,8 +181,7 @@ def load(path: Path | str) -> Checkpoint:
         if offsets[0] != 0 or offsets[-1] != len(codes) or np.any(np.diff(offsets) < 1):
             raise ValueError("bad population offsets")
         programs = [codes[offsets[i]:offsets[i + 1]] for i in range(len(offsets) - 1)]
-        from .evolve import population_of          # the compiled spans pass
-        population = population_of(programs)
+        population = tree.population_of(programs)
         raw = arrays["raw"].astype(np.float64)
         if raw.shape != (len(population),):
             raise ValueError("raw fitness does not match the population")

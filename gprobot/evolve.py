@@ -26,15 +26,16 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Sequence
 
 import numba
 import numpy as np
 
 from . import checkpoint as ckpt
 from . import errors, tree
+from .fitness import FitnessFunction, FitnessResult, adjusted  # noqa: F401 (evolve.FitnessResult: old home)
 from .config import GPConfig, to_dict
 
 _N_FUNCTIONS = len(tree.FUNCTIONS)          # IFLTE, PROGN2 are opcodes 0, 1
@@ -54,63 +55,14 @@ def make_rng(seed: int) -> np.random.Generator:
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence(int(seed))))
 
 
-# --- small array kernels (measuring only; evaluation is interpreter.execute) --
-@numba.njit(cache=True)
-def _spans_kernel(codes):
-    """Subtree sizes of one valid program (or of a concatenation of valid programs)."""
-    out, _ = _checked_spans_kernel(codes, np.array([0, len(codes)], np.int64))
+# --- measuring: the compiled passes of tree.py (unchecked: children of valid trees are valid) --
+def _spans_kernel(codes: np.ndarray) -> np.ndarray:
+    out = np.empty(len(codes), np.int32)
+    tree.spans_kernel(codes, np.array([0, len(codes)], np.int64), out)
     return out
 
 
-@numba.njit(cache=True)
-def _checked_spans_kernel(codes, offsets):
-    """Subtree sizes of concatenated programs, and whether each is exactly one tree."""
-    n = len(codes)
-    out = np.empty(n, np.int32)
-    stack = np.empty(n + 1, np.int64)
-    ok = True
-    for k in range(len(offsets) - 1):
-        sp = 0
-        for i in range(offsets[k + 1] - 1, offsets[k] - 1, -1):
-            op = codes[i]
-            if op >= _N_PRIMITIVES:
-                return out, False
-            a = _ARITY[op]
-            if sp < a:
-                return out, False
-            s = 1
-            for _ in range(a):
-                sp -= 1
-                s += stack[sp]
-            out[i] = s
-            stack[sp] = s
-            sp += 1
-        if sp != 1:
-            ok = False
-    return out, ok
-
-
-@numba.njit(cache=True)
-def _node_depths_kernel(codes):
-    """Depth (edges) of every node; a new program starts whenever the last one is complete."""
-    n = len(codes)
-    out = np.empty(n, np.int32)
-    dep = np.empty(n + 1, np.int64)      # per open function: depth of its children
-    left = np.empty(n + 1, np.int64)     # per open function: children still to come
-    sp = 0
-    for i in range(n):
-        d = dep[sp - 1] if sp > 0 else 0
-        out[i] = d
-        if sp > 0:
-            left[sp - 1] -= 1
-            if left[sp - 1] == 0:
-                sp -= 1
-        a = _ARITY[codes[i]]
-        if a > 0:
-            dep[sp] = d + 1
-            left[sp] = a
-            sp += 1
-    return out
+_node_depths_kernel = tree.node_depths_kernel
 
 
 @numba.njit(cache=True)
@@ -177,41 +129,12 @@ def grow(rng: np.random.Generator, max_depth: int, root_function: bool = True) -
 
 
 # --- populations -----------------------------------------------------------
-def population_of(programs: Sequence[np.ndarray]) -> tree.Population:
-    """A :class:`tree.Population` from opcode arrays (validated, spans by a compiled pass)."""
-    progs = [np.ascontiguousarray(p, dtype=np.uint8) for p in programs]
-    offsets = np.zeros(len(progs) + 1, dtype=np.int64)
-    if progs:
-        offsets[1:] = np.cumsum([len(p) for p in progs])
-        codes = np.concatenate(progs)
-    else:
-        codes = np.zeros(0, np.uint8)
-    sp, ok = _checked_spans_kernel(codes, offsets)
-    if not ok:
-        bad = next(i for i, p in enumerate(progs) if not _is_tree(p))
-        tree.validate(progs[bad])           # raises InvalidProgramError saying why
-        raise tree.InvalidProgramError(f"program {bad} is not exactly one tree")
-    return tree.Population(codes, sp, offsets)
-
-
-def _is_tree(codes: np.ndarray) -> bool:
-    try:
-        tree.validate(codes)
-    except tree.InvalidProgramError:
-        return False
-    return True
-
-
-def program_depths(population: tree.Population) -> np.ndarray:
-    """Koza depth of every program of a population."""
-    if len(population) == 0:
-        return np.zeros(0, np.int32)
-    nd = _node_depths_kernel(population.codes)
-    return np.maximum.reduceat(nd, population.offsets[:-1]).astype(np.int32)
+population_of = tree.population_of          # old home: callers may still import it from here
+program_depths = tree.program_depths
 
 
 def _depth(codes: np.ndarray) -> int:
-    return int(_node_depths_kernel(codes).max())
+    return int(tree.node_depths_kernel(codes).max())
 
 
 def ramped_half_and_half(rng: np.random.Generator, n: int, min_depth: int = 2, max_depth: int = 6,
@@ -383,31 +306,6 @@ def breed(rng: np.random.Generator, population: tree.Population, raw: np.ndarray
             parent = population.program(tournament(rng, raw, config.tournament_size))
             out.append(mutation(rng, parent, config.max_depth, config.mutation_max_depth))
     return BreedResult(population_of(out), counts, rejections, config.elitism)
-
-
-# --- the fitness seam ----------------------------------------------------------
-@dataclass(frozen=True)
-class FitnessResult:
-    """What a fitness function returns for one population.
-
-    ``raw``: float64[n], minimised, one per individual.  ``extras``: optional
-    per-individual arrays (e.g. ``survival_s``, ``success``, ``rs``); their
-    means go into the per-generation statistics as ``mean_<name>``.
-    """
-
-    raw: np.ndarray
-    extras: Mapping[str, np.ndarray] = field(default_factory=dict)
-
-
-#: fitness(population, generation) -> FitnessResult or a raw float array.  It
-#: must be a function of its arguments only (any noise keyed on the run's seed,
-#: the generation and the individual), or a resumed run cannot repeat a run.
-FitnessFunction = Callable[[tree.Population, int], "FitnessResult | np.ndarray"]
-
-
-def adjusted(raw):
-    """Koza's adjusted fitness ``1 / (1 + raw)`` (1 is best)."""
-    return 1.0 / (1.0 + np.asarray(raw, dtype=np.float64))
 
 
 def _evaluate(fitness: FitnessFunction, population: tree.Population, generation: int) -> FitnessResult:

@@ -21,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Iterable, Sequence
 
+import numba
 import numpy as np
 
 # --- the primitive set (paper 3.1, 3.2; spec "Terminals", "Functions") -----
@@ -50,46 +51,106 @@ class InvalidProgramError(ValueError):
     """An opcode array that is not one complete tree."""
 
 
-# --- measuring ------------------------------------------------------------
-def spans(codes: np.ndarray) -> np.ndarray:
-    """Subtree sizes of a prefix program (one backwards pass with a stack)."""
-    codes = np.asarray(codes)
+# --- measuring (compiled passes: the one definition of spans and depths) -----
+_ARITY64 = ARITY.astype(np.int64)
+_OK, _BAD_OPCODE, _MISSING_ARGS, _EXTRA_TREES, _EMPTY = range(5)   # spans_kernel's verdicts
+
+
+@numba.njit(cache=True, nogil=True)
+def spans_kernel(codes, offsets, out):
+    """Fill ``out`` with the subtree sizes of the programs ``codes[offsets[k]:offsets[k+1]]``.
+
+    One backwards pass per program with an array stack.  Returns ``(verdict,
+    program, node_or_count)``: verdict ``_OK`` when every program is exactly
+    one tree, else why the first bad program is not (unknown opcode / missing
+    arguments at a node, more than one tree (the count), empty).
+    """
+    stack = np.empty(len(codes) + 1, np.int64)
+    for k in range(len(offsets) - 1):
+        sp = 0
+        for i in range(offsets[k + 1] - 1, offsets[k] - 1, -1):
+            op = codes[i]
+            if op >= N_OPCODES:
+                return _BAD_OPCODE, k, i
+            a = _ARITY64[op]
+            if sp < a:
+                return _MISSING_ARGS, k, i
+            s = 1
+            for _ in range(a):
+                sp -= 1
+                s += stack[sp]
+            out[i] = s
+            stack[sp] = s
+            sp += 1
+        if sp == 0:
+            return _EMPTY, k, 0
+        if sp != 1:
+            return _EXTRA_TREES, k, sp
+    return _OK, 0, 0
+
+
+@numba.njit(cache=True, nogil=True)
+def node_depths_kernel(codes):
+    """Depth (edges) of every node of valid programs; a new program starts when the last is complete."""
     n = len(codes)
-    out = np.empty(n, dtype=np.int32)
-    stack: list[int] = []
-    for i in range(n - 1, -1, -1):
-        op = int(codes[i])
-        if not 0 <= op < N_OPCODES:
-            raise InvalidProgramError(f"unknown opcode {op} at node {i}")
-        a = int(ARITY[op])
-        if len(stack) < a:
-            raise InvalidProgramError(f"node {i} ({NAMES[op]}) is missing arguments")
-        s = 1
-        for _ in range(a):
-            s += stack.pop()
-        out[i] = s
-        stack.append(s)
-    if len(stack) != 1:
-        raise InvalidProgramError(f"{len(stack)} trees where one was expected" if stack else "empty program")
+    out = np.empty(n, np.int32)
+    dep = np.empty(n + 1, np.int64)      # per open function: depth of its children
+    left = np.empty(n + 1, np.int64)     # per open function: children still to come
+    sp = 0
+    for i in range(n):
+        d = dep[sp - 1] if sp > 0 else 0
+        out[i] = d
+        if sp > 0:
+            left[sp - 1] -= 1
+            if left[sp - 1] == 0:
+                sp -= 1
+        a = _ARITY64[codes[i]]
+        if a > 0:
+            dep[sp] = d + 1
+            left[sp] = a
+            sp += 1
+    return out
+
+
+def _as_codes(codes) -> np.ndarray:
+    """``codes`` as a contiguous ``uint8`` 1-D array; raise on a wrong shape or an out-of-range opcode."""
+    arr = np.asarray(codes)
+    if arr.ndim != 1:
+        raise InvalidProgramError("a program is a 1-D opcode array")
+    if arr.dtype == np.uint8:
+        return np.ascontiguousarray(arr)
+    if arr.size and not np.issubdtype(arr.dtype, np.integer):
+        raise InvalidProgramError(f"opcodes must be integers, got {arr.dtype}")
+    bad = np.flatnonzero((arr < 0) | (arr >= N_OPCODES)) if arr.size else ()
+    if len(bad):
+        raise InvalidProgramError(f"unknown opcode {int(arr[bad[-1]])} at node {int(bad[-1])}")
+    return arr.astype(np.uint8)
+
+
+def _raise_invalid(verdict: int, where: int, codes: np.ndarray, program: str = "") -> None:
+    if verdict == _BAD_OPCODE:
+        raise InvalidProgramError(f"{program}unknown opcode {int(codes[where])} at node {where}")
+    if verdict == _MISSING_ARGS:
+        raise InvalidProgramError(f"{program}node {where} ({NAMES[int(codes[where])]}) is missing arguments")
+    if verdict == _EXTRA_TREES:
+        raise InvalidProgramError(f"{program}{where} trees where one was expected")
+    raise InvalidProgramError(f"{program}empty program")
+
+
+def spans(codes: np.ndarray) -> np.ndarray:
+    """Subtree sizes of one prefix program; raise :class:`InvalidProgramError` unless it is one tree."""
+    arr = _as_codes(codes)
+    out = np.empty(len(arr), np.int32)
+    verdict, _, where = spans_kernel(arr, np.array([0, len(arr)], np.int64), out)
+    if verdict != _OK:
+        _raise_invalid(verdict, where, arr)
     return out
 
 
 def node_depths(codes: np.ndarray) -> np.ndarray:
-    """Depth (edges from the root) of every node."""
-    codes = np.asarray(codes)
-    out = np.empty(len(codes), dtype=np.int32)
-    pending: list[list[int]] = []   # [depth of children, children still to come]
-    for i, op in enumerate(codes):
-        d = pending[-1][0] if pending else 0
-        out[i] = d
-        if pending:
-            pending[-1][1] -= 1
-            if pending[-1][1] == 0:
-                pending.pop()
-        a = int(ARITY[int(op)])
-        if a:
-            pending.append([d + 1, a])
-    return out
+    """Depth (edges from the root) of every node of one program."""
+    arr = validate(codes)
+    return node_depths_kernel(arr)
 
 
 def size(codes: np.ndarray) -> int:
@@ -104,11 +165,9 @@ def depth(codes: np.ndarray) -> int:
 
 def validate(codes: np.ndarray) -> np.ndarray:
     """Return ``codes`` as a ``uint8`` array if it is exactly one tree, else raise."""
-    arr = np.asarray(codes)
-    if arr.ndim != 1:
-        raise InvalidProgramError("a program is a 1-D opcode array")
+    arr = _as_codes(codes)
     spans(arr)
-    return arr.astype(np.uint8, copy=False)
+    return arr
 
 
 # --- s-expressions --------------------------------------------------------
@@ -225,17 +284,11 @@ class Population:
 
     @classmethod
     def from_programs(cls, programs: Iterable[np.ndarray]) -> "Population":
-        progs = [validate(p) for p in programs]
-        offsets = np.zeros(len(progs) + 1, dtype=np.int64)
-        if progs:
-            offsets[1:] = np.cumsum([len(p) for p in progs])
-        codes = np.concatenate(progs).astype(np.uint8) if progs else np.zeros(0, np.uint8)
-        sp = np.concatenate([spans(p) for p in progs]) if progs else np.zeros(0, np.int32)
-        return cls(codes, sp.astype(np.int32), offsets)
+        return population_of(list(programs))
 
     @classmethod
     def from_sexprs(cls, texts: Sequence[str]) -> "Population":
-        return cls.from_programs(parse(t) for t in texts)
+        return population_of([parse(t) for t in texts])
 
     def __len__(self) -> int:
         return len(self.offsets) - 1
@@ -253,7 +306,37 @@ class Population:
         return np.diff(self.offsets)
 
     def depths(self) -> np.ndarray:
-        return np.array([depth(self.program(i)) for i in range(len(self))], dtype=np.int32)
+        return program_depths(self)
 
     def subset(self, indices: Sequence[int]) -> "Population":
-        return Population.from_programs(self.program(int(i)) for i in indices)
+        return population_of([self.program(int(i)) for i in indices])
+
+
+def population_of(programs: Sequence[np.ndarray]) -> Population:
+    """A :class:`Population` from opcode arrays: validated, spans by one compiled pass."""
+    progs = []
+    for k, p in enumerate(programs):
+        try:
+            progs.append(_as_codes(p))
+        except InvalidProgramError as exc:
+            raise InvalidProgramError(f"program {k}: {exc}") from None
+    offsets = np.zeros(len(progs) + 1, dtype=np.int64)
+    if progs:
+        offsets[1:] = np.cumsum([len(p) for p in progs])
+        codes = np.concatenate(progs)
+    else:
+        codes = np.zeros(0, np.uint8)
+    sp = np.empty(len(codes), np.int32)
+    verdict, k, where = spans_kernel(codes, offsets, sp)
+    if verdict != _OK:
+        _raise_invalid(verdict, where - (offsets[k] if verdict in (_BAD_OPCODE, _MISSING_ARGS) else 0),
+                       progs[k], f"program {k}: ")
+    return Population(codes, sp, offsets)
+
+
+def program_depths(population: Population) -> np.ndarray:
+    """Koza depth of every program of a population."""
+    if len(population) == 0:
+        return np.zeros(0, np.int32)
+    nd = node_depths_kernel(population.codes)
+    return np.maximum.reduceat(nd, population.offsets[:-1]).astype(np.int32)

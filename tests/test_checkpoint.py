@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from gprobot import checkpoint as ckpt
-from gprobot import evolve
+from gprobot import evolve, tree
 from gprobot.config import GPConfig
 from gprobot.errors import UsageError
 from synthetic_fitness import synthetic_fitness
@@ -112,7 +112,7 @@ def test_checkpoint_round_trip(reference):
     state = ckpt.load(ref_dir / ckpt.FILENAME)
     assert state.generation == CFG.generations - 1 and state.config == CFG and state.seed == SEED
     assert state.history == ref.history and state.settings == SETTINGS
-    assert evolve.population_of([state.best_codes]).sexpr(0) == ref.best_program
+    assert tree.population_of([state.best_codes]).sexpr(0) == ref.best_program
     assert len(state.population) == CFG.population and state.raw.shape == (CFG.population,)
     assert ckpt.dumps(state) == (ref_dir / ckpt.FILENAME).read_bytes()      # deterministic bytes
     assert (ref_dir / "best.sexpr").read_text() == ref.best_program + "\n"

@@ -1,12 +1,14 @@
 """Programs as prefix arrays: parse/print, errors, Koza's depth and size."""
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gprobot import evolve, tree
+from gprobot import tree
 from gprobot.tree import ProgramSyntaxError
 
 _terminals = st.sampled_from(tree.TERMINALS).map(lambda op: [op])
@@ -43,9 +45,23 @@ def test_spans_and_depths_are_consistent(codes):
         sub = codes[i:i + sp[i]]
         assert np.array_equal(tree.spans(sub), sp[i:i + sp[i]])          # a subtree is a tree
         assert tree.depth(sub) == nd[i:i + sp[i]].max() - nd[i]
-    # the compiled passes of the engine agree with tree.py
-    assert np.array_equal(evolve._spans_kernel(codes), sp)
-    assert np.array_equal(evolve._node_depths_kernel(codes), nd)
+    # the compiled passes agree with a plain recursive walk
+    ref_sp, ref_nd = _recursive_spans_and_depths(codes)
+    assert np.array_equal(sp, ref_sp) and np.array_equal(nd, ref_nd)
+
+
+def _recursive_spans_and_depths(codes):
+    sp, nd = np.zeros(len(codes), int), np.zeros(len(codes), int)
+
+    def walk(i, d):
+        nd[i], j = d, i + 1
+        for _ in range(tree.ARITY[codes[i]]):
+            j = walk(j, d + 1)
+        sp[i] = j - i
+        return j
+
+    assert walk(0, 0) == len(codes)
+    return sp, nd
 
 
 @pytest.mark.parametrize("text, size, depth", [
@@ -98,12 +114,20 @@ def test_malformed_programs_name_position_and_symbol(text, position, symbol, wor
     assert isinstance(err, ValueError)
 
 
-def test_invalid_opcode_arrays_are_refused():
-    for bad in ([tree.PROGN2, tree.TL], [tree.TL, tree.TR], [], [99]):
-        with pytest.raises(tree.InvalidProgramError):
-            tree.validate(np.array(bad, dtype=np.uint8))
-    with pytest.raises(tree.InvalidProgramError):
-        evolve.population_of([np.array([tree.PROGN2, tree.TL], np.uint8)])
+@pytest.mark.parametrize("bad, words", [
+    ([tree.PROGN2, tree.TL], "node 0 (PROGN2) is missing arguments"),
+    ([tree.TL, tree.TR], "2 trees where one was expected"),
+    ([], "empty program"),
+    ([99], "unknown opcode 99 at node 0"),
+    ([tree.PROGN2, tree.TL, 300], "unknown opcode 300 at node 2"),
+])
+def test_invalid_opcode_arrays_are_refused_saying_why(bad, words):
+    dtype = np.int64 if any(b > 255 for b in bad) else np.uint8
+    with pytest.raises(tree.InvalidProgramError, match=re.escape(words)):
+        tree.validate(np.array(bad, dtype=dtype))
+    good = np.array([tree.TL], np.uint8)
+    with pytest.raises(tree.InvalidProgramError, match=re.escape("program 1: " + words)):
+        tree.population_of([good, np.array(bad, dtype=dtype), good])
 
 
 def test_deep_chain_parses_prints_and_measures_without_recursion():
@@ -120,8 +144,8 @@ def test_population_arrays():
     assert len(pop) == 3 and [pop.sexpr(i) for i in range(3)] == texts
     assert pop.sizes().tolist() == [5, 1, 5] and pop.depths().tolist() == [1, 0, 2]
     assert pop.offsets.tolist() == [0, 5, 6, 11]
-    fast = evolve.population_of(pop.programs())
+    fast = tree.population_of(pop.programs())
     for name in ("codes", "spans", "offsets"):
         assert np.array_equal(getattr(fast, name), getattr(pop, name))
-    assert evolve.program_depths(pop).tolist() == [1, 0, 2]
+    assert tree.program_depths(pop).tolist() == [1, 0, 2]
     assert pop.subset([2, 0]).sexpr(0) == texts[2]
