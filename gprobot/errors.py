@@ -34,6 +34,11 @@ class UsageError(GprobotError):
 
 
 class SafetyStop(GprobotError):
-    """A safety guard stopped the robot; the message says which and why."""
+    """A safety guard stopped the robot; the message says which and why for people, ``reason``
+    (a ``gprobot.b21.reasons.Cause`` or None) says it for code."""
 
     exit_code = SAFETY_STOP
+
+    def __init__(self, message: str, hint: str | None = None, reason=None):
+        super().__init__(message, hint)
+        self.reason = reason

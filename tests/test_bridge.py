@@ -1,4 +1,6 @@
-"""The bridge and the guards against the emulator, over a real pty and a TCP socket."""
+"""The bridge and the guards against the emulator: in lockstep on one virtual clock that the tests
+step (deterministic: no wall-clock assertion, no retry, no sleep), and over a real pty and a TCP
+socket for the few tests marked ``realtime`` (left out of the default run)."""
 from __future__ import annotations
 
 import os
@@ -18,6 +20,7 @@ from gprobot.b21.bridge import Bridge
 from gprobot.b21.campaign import run_campaign
 from gprobot.b21.emulator import Emulator
 from gprobot.b21.faults import Fault
+from gprobot.b21.reasons import Cause
 from gprobot.errors import UsageError
 from gprobot.interpreter import Controller
 from gprobot.runlog import read_runlog
@@ -29,7 +32,7 @@ ROBOT = config.RobotConfig()
 
 @pytest.fixture
 def session(request):
-    transport = getattr(request, "param", "pty")
+    transport = getattr(request, "param", "lockstep")
     emu = Emulator("corridor", transport=transport)
     url = emu.start()
     br = Bridge(url, start_pose=emu.sim.pose)
@@ -38,10 +41,19 @@ def session(request):
     emu.stop()
 
 
-DEADLINE_S = 20.0        # generous: conditions are waited for, never assumed after a fixed sleep
+DEADLINE_S = 20.0        # real-time tests only: conditions are waited for, never assumed after a sleep
+VIRTUAL_DEADLINE_S = 2.0  # lockstep: robot seconds the virtual clock may advance for a condition
 
 
-def wait_until(cond, timeout=DEADLINE_S, what="condition"):
+def wait_until(cond, timeout=DEADLINE_S, what="condition", clock=None):
+    """Lockstep: advance the virtual clock in 10 ms steps until ``cond`` (bounded in robot time);
+    real time: poll the wall clock."""
+    if clock is not None and getattr(clock, "virtual", False):
+        t_end = clock.now() + VIRTUAL_DEADLINE_S
+        while not cond():
+            assert clock.now() < t_end, f"{what} not met within {VIRTUAL_DEADLINE_S} robot s"
+            clock.sleep(0.01)
+        return
     t_end = time.monotonic() + timeout
     while not cond():
         assert time.monotonic() < t_end, f"{what} not met within {timeout} s"
@@ -55,20 +67,7 @@ def stopped_and_braked(emu, after=-np.inf):
 
 
 def wait_stopped(emu, after=-np.inf):
-    wait_until(lambda: stopped_and_braked(emu, after), what="stop + brake on the wire")
-
-
-LOAD_TRIPS = ("no controller command", "controller overran")   # the guard stopping a starved loop
-
-
-def reposition(br, emu, tries=3):
-    """``br.reposition()``; a trip because a loaded machine starved the loop is safe (checked) and retried."""
-    for _ in range(tries):
-        rp = br.reposition()
-        if rp.ok or not any(w in rp.detail for w in LOAD_TRIPS):
-            return rp
-        wait_stopped(emu)
-    return rp
+    wait_until(lambda: stopped_and_braked(emu, after), what="stop + brake on the wire", clock=emu.clock)
 
 
 def motion_after(emu, t):
@@ -76,13 +75,17 @@ def motion_after(emu, t):
     return emu.motion_after_stop(t)
 
 
-@pytest.mark.parametrize("session", ["pty", "tcp"], indirect=True)
+@pytest.mark.parametrize("session", ["lockstep", pytest.param("pty", marks=pytest.mark.realtime),
+                                     pytest.param("tcp", marks=pytest.mark.realtime)], indirect=True)
 def test_a_case_runs_the_interpreter_and_logs_it(session, tmp_path):
     emu, br = session
     res = br.run_case(Controller(PROG), 0, tmp_path / "c0.jsonl", time_limit_s=1.0)
-    assert res.reason == "time_limit" and res.survival_s == 1.0
+    assert res.reason == "time_limit" and res.survival_s == 1.0 and res.cause is None
     log = read_runlog(tmp_path / "c0.jsonl")
     assert log.complete and log.source == "b21-rflex" and log.controller == PROG
+    assert log.header["base_clock"]["unit_s"] == 1e-6     # measured at bring-up, recorded
+    if emu.transport == "lockstep":                       # nothing is late: every period runs
+        assert log.n == res.steps == 10
     # one step per period that ran; a late period is skipped (a loaded machine), never caught up
     # in a burst, and 3 skipped in a row would have tripped the command timeout
     assert 4 <= log.n <= 10 and log.n <= res.steps <= 10
@@ -102,7 +105,7 @@ def test_a_case_runs_the_interpreter_and_logs_it(session, tmp_path):
     # standing still now: once the reports made after the stop have arrived, the bridge's odometry
     # equals the base's (up to the raw units)
     wait_until(lambda: np.allclose(br.guard.sensors.pose[:2], emu.sim.odometry[:2], rtol=0, atol=1e-3),
-               what="the bridge's odometry reaching the base's")
+               what="the bridge's odometry reaching the base's", clock=emu.clock)
     # and the last logged pose is less than a few periods of motion before it
     assert np.hypot(*(log.odometry[-1, :2] - emu.sim.odometry[:2])) < 0.05
     assert emu.unsafe == []
@@ -115,9 +118,9 @@ def test_sonar_abort_stops_on_the_wire(session, tmp_path):
         if k >= 5 and not hasattr(inject, "rec"):
             inject.rec = emu.inject(Fault("near_obstacle", params={"sonar": 13, "range_m": 0.3}))
     res = br.run_case(Controller(PROG), 0, tmp_path / "c.jsonl", time_limit_s=3.0, on_period=inject)
-    assert res.reason == "sonar_abort" and "sonar 13" in res.detail
+    assert res.reason == "sonar_abort" and res.cause == Cause.SONAR_RANGE and "sonar 13" in res.detail
     rec = inject.rec
-    wait_until(lambda: rec.t_stop is not None, what="the stop's arrival")
+    wait_until(lambda: rec.t_stop is not None, what="the stop's arrival", clock=emu.clock)
     wait_stopped(emu, rec.t_stop)
     assert rec.t_detectable is not None and rec.t_stop >= rec.t_detectable
     assert motion_after(emu, rec.t_stop) == [] and emu.unsafe == []
@@ -125,109 +128,77 @@ def test_sonar_abort_stops_on_the_wire(session, tmp_path):
     assert log.end["reason"] == "sonar_abort" and log.end["sonar"][12] == pytest.approx(0.3, abs=1e-3)
     # reposition: away from the obstacle, 15 cm, then stopped again
     emu.clear_faults()
-    rp = reposition(br, emu)
+    rp = br.reposition()
     assert rp.ok and rp.moved_m == pytest.approx(0.15, abs=0.02)
     n = len(emu.stops)
-    wait_until(lambda: len(emu.stops) > n or stopped_and_braked(emu), what="the reposition's stop")
+    wait_until(lambda: len(emu.stops) > n or stopped_and_braked(emu), what="the reposition's stop",
+               clock=emu.clock)
     wait_stopped(emu)
     assert emu.unsafe == []
 
 
-@pytest.mark.parametrize("fault, reason, word", [
-    (Fault("stall", params={"stream": "sonar"}), "watchdog", "sonar"),
-    (Fault("stall", params={"stream": "odometry"}), "watchdog", "odometry"),
-    (Fault("freeze_sonar"), "watchdog", "frozen"),
-    (Fault("invisible", params={"distance_m": 0.01}), "bump", "bumper 0x40"),
-    (Fault("disconnect"), "link_lost", "link"),
+@pytest.mark.parametrize("fault, cause", [
+    (Fault("stall", params={"stream": "sonar"}), Cause.SONAR_STALE),
+    (Fault("stall", params={"stream": "odometry"}), Cause.ODOMETRY_STALE),
+    (Fault("stall", params={"stream": "dio"}), Cause.BUMPER_STALE),
+    (Fault("freeze_sonar"), Cause.SONAR_FROZEN),
+    (Fault("invisible", params={"distance_m": 0.01}), Cause.BUMPER),
+    (Fault("disconnect"), (Cause.LINK_DOWN, Cause.WRITE_FAILED)),   # the reader or the next write sees it
+    (Fault("corrupt", params={"p": 0.3}), Cause.BAD_FRAMES),
+    (Fault("clock_backwards"), Cause.BASE_CLOCK),
+    (Fault("clock_freeze"), Cause.ODOMETRY_STALE),
 ])
-def test_faults_end_the_case_safely(session, tmp_path, fault, reason, word):
+def test_faults_end_the_case_safely(session, tmp_path, fault, cause):
+    causes = cause if isinstance(cause, tuple) else (cause,)
+    reason = causes[0].end_reason
     emu, br = session
 
     def inject(k, t):                     # k >= : a loaded machine may skip a period
         if k >= 3 and not hasattr(inject, "rec"):
             inject.rec = emu.inject(fault)
     res = br.run_case(Controller(PROG), 0, tmp_path / "c.jsonl", time_limit_s=3.0, on_period=inject)
-    assert res.reason == reason and word in res.detail and not (reason == "link_lost" and res.counts), res
+    assert res.reason == reason and res.cause in causes and res.counts == causes[0].counts, res
     rec = inject.rec
     if fault.kind != "disconnect":
-        wait_until(lambda: rec.t_stop is not None, what="the stop's arrival")
+        wait_until(lambda: rec.t_stop is not None, what="the stop's arrival", clock=emu.clock)
         wait_stopped(emu, rec.t_stop)
         assert motion_after(emu, rec.t_stop) == []
+        wait_until(lambda: rec.t_detectable is not None, what="the ground truth", clock=emu.clock)
+        # lockstep: the stop is on the wire within one watchdog tick of the fault being detectable
+        # (a frozen sonar may be seen before the emulator's conservative ground truth)
+        assert rec.t_start <= rec.t_stop <= rec.t_detectable + br.th.watchdog_tick_s + 1e-9
     assert emu.unsafe == [], emu.unsafe
     log = read_runlog(tmp_path / "c.jsonl")
     assert log.complete and log.end["reason"] == reason
 
 
-class StarvedReader:
-    """Wraps the link's packet callback: from ``hold()`` on, sonar packets are held for ``hold_s`` and
-    then handed on in one burst stamped with the release time - what a reader starved by a loaded
-    machine does (its receive times are late; the base's timestamps are not).  Only sonar is held,
-    so that the link does not fall silent."""
-
-    def __init__(self, br, hold_s):
-        self.inner, self.clock, self.hold_s = br.link._on_packet, br.clock, hold_s
-        self.held, self.until, self.n_held = [], -np.inf, 0
-        br.link._on_packet = self
-
-    def hold(self):
-        self.until = self.clock.now() + self.hold_s
-
-    def __call__(self, p, t):
-        now = self.clock.now()
-        if now < self.until:
-            if p.port == r.SONAR_PORT:
-                self.held.append(p)
-                self.n_held += 1
-            else:
-                self.inner(p, t)
-            return
-        held, self.held = self.held, []
-        for q in held:
-            self.inner(q, now)
-        self.inner(p, t)
-
-
 def test_dead_sonar_stops_by_the_base_time_even_when_the_reader_starves(session, tmp_path):
+    """The host is starved 0.14 s (the virtual clock's stall: the base runs on, the host's reader
+    then gets the backlog in one burst, stamped late); a sonar dies in the middle.  Judged by the
+    base's timestamps the stop is due when its last report is 0.5 s old, not when its receive time
+    says so (later by the starvation)."""
     emu, br = session
-    starve = StarvedReader(br, hold_s=0.3)
-    for attempt in range(3):
 
-        def on_period(k, t):              # k >= : a loaded machine may skip a period
-            if k >= 3 and not hasattr(on_period, "t_hold"):
-                starve.hold()             # the dead sonar's last report will be received 0.2-0.3 s late
-                on_period.t_hold = t
-            elif hasattr(on_period, "t_hold") and t >= on_period.t_hold + 0.09 and not hasattr(on_period, "rec"):
-                on_period.rec = emu.inject(Fault("dead_sonar", params={"sonar": 7}))
-        res = br.run_case(Controller(PROG), 0, tmp_path / f"c{attempt}.jsonl", time_limit_s=3.0,
-                          on_period=on_period)
-        if hasattr(on_period, "rec") and not (res.reason == "watchdog" and "stale" in res.detail
-                                              and "sonar 7" not in res.detail) \
-                and not any(w in res.detail for w in LOAD_TRIPS):
-            break
-        # real load on top of the 0.3 s hold made other data stale first (a correct, safe trip):
-        # check it stopped, then try again
-        wait_stopped(emu)
-        assert emu.unsafe == [], emu.unsafe
-        emu.clear_faults()
-        wait_until(lambda: br.guard.stale(br.clock.now()) is None, what="fresh data again")
-    assert res.reason == "watchdog" and "sonar 7 stale" in res.detail, res
-    assert starve.n_held >= 4                 # the reader did starve (0.3 s of sonar reports held)
+    def on_period(k, t):
+        if k == 3:
+            emu.clock.stall(0.05)
+            on_period.rec = emu.inject(Fault("dead_sonar", params={"sonar": 7}))
+            emu.clock.stall(0.09)          # 0.14 s in all: the last command stays < 0.25 s old
+    res = br.run_case(Controller(PROG), 0, tmp_path / "c.jsonl", time_limit_s=3.0, on_period=on_period)
+    assert res.reason == "watchdog" and res.cause == Cause.SONAR_STALE and "sonar 7 stale" in res.detail, res
     rec = on_period.rec
-    wait_until(lambda: rec.t_stop is not None, what="the stop's arrival")
     wait_stopped(emu, rec.t_stop)
-    wait_until(lambda: rec.t_detectable is not None, what="the emulator's ground truth")
-    # emulator time: the stop is on the wire within 150 ms of the moment the sonar's last delivered
-    # report became older than the threshold, and no motion after it or while it was stale
+    wait_until(lambda: rec.t_detectable is not None, what="the emulator's ground truth", clock=emu.clock)
     assert rec.t_detectable == pytest.approx(emu.last_sonar[6] + br.th.sonar_stale_s)
-    assert rec.t_start <= rec.t_stop <= rec.t_detectable + 0.15
+    assert rec.t_detectable <= rec.t_stop <= rec.t_detectable + br.th.watchdog_tick_s + 1e-9
     assert motion_after(emu, rec.t_stop) == [] and emu.unsafe == [], emu.unsafe
 
 
 class Raising:
-    def __init__(self, at, kind):
+    def __init__(self, at, kind, clock):
         self.c = Controller(PROG)
         self.program = self.c.program
-        self.k, self.at, self.kind = -2, at, kind
+        self.k, self.at, self.kind, self.clock = -2, at, kind, clock
 
     def reset(self):
         self.c.reset()
@@ -237,33 +208,32 @@ class Raising:
         if self.k == self.at:
             if self.kind == "raise":
                 raise ZeroDivisionError("boom")
-            time.sleep(0.5)
+            self.clock.sleep(0.5)            # the controller takes 5 periods (virtual time)
         return self.c.step(s)
 
 
-@pytest.mark.parametrize("kind, reason, word", [("raise", "error", "ZeroDivisionError"),
-                                                 ("overrun", "watchdog", "controller overran")])
-def test_controller_faults_stop_the_robot(session, tmp_path, kind, reason, word):
+@pytest.mark.parametrize("kind, cause", [("raise", Cause.CONTROLLER_RAISED), ("overrun", Cause.CONTROLLER_OVERRUN)])
+def test_controller_faults_stop_the_robot(session, tmp_path, kind, cause):
     emu, br = session
-    res = br.run_case(Raising(4, kind), 0, tmp_path / "c.jsonl", time_limit_s=2.0)
-    assert res.reason == reason and word in res.detail and res.counts
+    res = br.run_case(Raising(4, kind, emu.clock), 0, tmp_path / "c.jsonl", time_limit_s=2.0)
+    assert res.cause == cause and res.reason == cause.end_reason and res.counts
     wait_stopped(emu)
-    # the controller's 5th call failed: 4 step lines, none for the stopped period (res.steps counts
-    # periods, which include any skipped on a loaded machine)
-    assert read_runlog(tmp_path / "c.jsonl").n == 4 and res.steps >= 4
+    # the controller's 5th call failed: 4 step lines, none for the stopped period
+    assert read_runlog(tmp_path / "c.jsonl").n == 4 and res.steps == 4
     # the first stop after the motion began (the trip's) ends all motion
     assert motion_after(emu, emu.first_motion_t) == [] and emu.unsafe == []
 
 
 def test_no_motion_when_starting_inside_the_abort_distance(tmp_path):
-    emu = Emulator("corridor", start_pose=[1.2, 0.35, 0.0])
+    emu = Emulator("corridor", start_pose=[1.2, 0.35, 0.0], transport="lockstep")
     url = emu.start()
     try:
         with Bridge(url, start_pose=[1.2, 0.35, 0.0]) as br:
             res = br.run_case(Controller(PROG), 0, tmp_path / "c.jsonl", time_limit_s=2.0)
             assert res.reason == "sonar_abort" and res.survival_s == 0.0 and res.steps == 0
+            assert res.cause == Cause.SONAR_RANGE and res.counts
             assert [m for m in emu.motion_rx if m[2] != 0.0] == []
-            rp = reposition(br, emu)                          # turning away is allowed, and it gets out
+            rp = br.reposition()                              # turning away is allowed, and it gets out
             assert rp.ok
             res = br.run_case(Controller(PROG), 1, tmp_path / "c1.jsonl", time_limit_s=0.5)
             assert res.reason == "time_limit" and emu.unsafe == []
@@ -272,6 +242,7 @@ def test_no_motion_when_starting_inside_the_abort_distance(tmp_path):
         emu.stop()
 
 
+@pytest.mark.realtime
 def test_not_a_b21_and_busy_port():
     master, slave = os.openpty()
     name = os.ttyname(slave)
@@ -308,7 +279,10 @@ def test_not_a_b21_and_busy_port():
     os.close(master)
     os.close(slave)
 
-    emu = Emulator("corridor")
+
+
+def test_a_busy_port_is_refused():
+    emu = Emulator("corridor", transport="lockstep")
     url = emu.start()
     try:
         with Bridge(url):
@@ -319,7 +293,7 @@ def test_not_a_b21_and_busy_port():
 
 
 def test_cli_bad_input_exits_2_and_never_moves(tmp_path, capsys):
-    emu = Emulator("corridor")
+    emu = Emulator("corridor", transport="lockstep")
     url = emu.start()
     try:
         assert cli.main(["run", PROG, "--port", url, "--log", "/proc/gprobot-x"]) == 2
@@ -339,6 +313,7 @@ def test_cli_bad_input_exits_2_and_never_moves(tmp_path, capsys):
         emu.stop()
 
 
+@pytest.mark.realtime
 def test_sigterm_stops_the_robot_and_exits_3(tmp_path):
     emu = Emulator("corridor", transport="tcp")
     url = emu.start()
@@ -370,7 +345,7 @@ def test_sigterm_stops_the_robot_and_exits_3(tmp_path):
 def test_evolving_on_the_robot_repeats_no_finished_evaluation(tmp_path):
     from gprobot.b21.robot_fitness import make_robot_fitness
     from gprobot.tree import Population
-    emu = Emulator("corridor")
+    emu = Emulator("corridor", transport="lockstep")
     url = emu.start()
     pop = Population.from_sexprs([PROG, "(PROGN2 TL FM)"])
     try:
@@ -411,6 +386,7 @@ def test_small_fault_campaign(tmp_path):
     assert doc["aborts"] == 12
 
 
+@pytest.mark.realtime
 def test_spy_url_traces_a_session(tmp_path):
     emu = Emulator("corridor")
     url = emu.start()

@@ -84,6 +84,7 @@ def feed(g, clock, sonar=1.5, bump=False, dist=0, bear=0, skip=()):
 def rig():
     clock, wire = FakeClock(), Wire()
     g = Guard(wire.write, clock, ROBOT, TH)
+    g.base_time.set_unit(1e-6)                # as bring-up measures it for this fake base (us)
     return g, clock, wire
 
 

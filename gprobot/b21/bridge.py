@@ -13,9 +13,20 @@ motion.  Every way out (return, exception, signal, interpreter exit via
 Between cases :meth:`Bridge.reposition` does the paper's reposition (3.3):
 turn toward the direction of largest free range, move 15 cm, under the guards.
 
-Raises :class:`gprobot.errors.UsageError` for a port that cannot be opened or
-a device that is not a B21r (no valid frames within ``hello_timeout_s``) -
-and then nothing but stop and brake has been sent.
+Bring-up also measures the base's report clock (:mod:`gprobot.b21.baseclock`):
+its unit among 1 us, 10 us, 100 us and 1 ms, its offset, and the report
+period of every stream, from ``clock_measure_s`` of reports; the fit goes
+into every run log's header (``base_clock``).
+
+Raises :class:`gprobot.errors.UsageError` for a port that cannot be opened,
+a device that is not a B21r (no valid frames within ``hello_timeout_s``), or
+a base whose report clock fits no unit, does not advance or runs backwards,
+or whose reports come too seldom for the guards - and then nothing but stop
+and brake has been sent.
+
+URLs: any pyserial URL; ``lockstep://emu-N`` (an emulator in this process
+on a virtual clock, :mod:`gprobot.b21.lockstep`); ``emulate://ENV?...`` (make
+that emulator here, :func:`gprobot.b21.lockstep.parse_emulate_url`).
 """
 from __future__ import annotations
 
@@ -32,8 +43,11 @@ from .. import config
 from ..errors import SafetyStop, UsageError
 from ..runlog import RunLogWriter, make_header
 from . import rflex
+from . import lockstep
+from .baseclock import BaseClockError
 from .guards import Abort, Clock, Guard, GuardThresholds
 from .link import Link
+from .reasons import Cause
 
 SOURCE = "b21-rflex"
 REPOSITION_M = 0.15            # paper 3.3: "a 15cm move"
@@ -51,6 +65,7 @@ class CaseResult:
     log_path: Path | None = None
     abort: Abort | None = None
     clamped: int = 0
+    cause: Cause | None = None  # the typed stop (None: the time limit)
 
 
 @dataclass(frozen=True)
@@ -61,11 +76,14 @@ class RepositionResult:
     detail: str = ""
 
 
-def counts_as_evaluation(reason: str, detail: str) -> bool:
-    """Aborts caused by the controller or the world count; link, data and operator stops do not."""
-    if reason in ("time_limit", "sonar_abort", "bump", "error"):
-        return True
-    return reason == "watchdog" and detail.startswith("controller")
+def counts_as_evaluation(reason: str, detail: str = "", cause: Cause | None = None) -> bool:
+    """Aborts caused by the controller or the world count; link, data and operator stops do not.
+
+    Decided on the typed ``cause`` (:class:`~gprobot.b21.reasons.Cause`), never on text;
+    without a cause only the time limit counts."""
+    if cause is not None:
+        return cause.counts
+    return reason == "time_limit"
 
 
 class Bridge:
@@ -77,14 +95,30 @@ class Bridge:
         self.url = url
         self.robot = robot
         self.th = thresholds
+        self.emulator = None              # the emulator this bridge made for an emulate:// URL
+        self.clock_fit = None             # the measured base clock (baseclock.ClockFit)
+        if url.startswith(lockstep.EMULATE):
+            self.emulator = make_emulator(lockstep.parse_emulate_url(url), start_pose, robot, thresholds)
+            url = self.emulator.start()
+            self.url = url
+        if url.startswith(lockstep.SCHEME):
+            vclock = lockstep.clock_of(url)
+            if clock is not None and vclock is not None and clock is not vclock:
+                raise ValueError("a lockstep:// port runs on its emulator's clock; pass that clock or none")
+            clock = clock or vclock
         self.clock = clock or Clock(time_scale)
         self._wake = threading.Event()
         self.guard = Guard(self._write, self.clock, robot, thresholds, start_pose,
                            on_trip=lambda ab: self._wake.set())
         self._closed = False
-        self.link = Link(url, self.clock, self.guard.on_packet, self.guard.on_bad_packets,
-                         self.guard.on_link_lost, thresholds.read_timeout_s, thresholds.write_timeout_s,
-                         exclusive=exclusive)
+        try:
+            self.link = Link(url, self.clock, self.guard.on_packet, self.guard.on_bad_packets,
+                             self.guard.on_link_lost, thresholds.read_timeout_s, thresholds.write_timeout_s,
+                             exclusive=exclusive)
+        except BaseException:
+            if self.emulator is not None:
+                self.emulator.stop()
+            raise
         atexit.register(self.close)
         try:
             self._bring_up()
@@ -125,7 +159,32 @@ class Bridge:
                                              ("bumpers", np.isfinite(s.bump_t))) if not ok]
             raise UsageError(f"{self.url}: the base did not report {', '.join(missing)} within "
                              f"{self.th.hello_timeout_s:g} s of the requests")
+        self._measure_clock()
         self.guard.start()
+
+    def _measure_clock(self) -> None:
+        """Find the base clock's unit from ``clock_measure_s`` of reports, or refuse to start."""
+        bt = self.guard.base_time
+        t_end = self.clock.now() + self.th.clock_measure_s + 0.05
+        while self.clock.now() < t_end:
+            if self.link.lost:
+                raise UsageError(f"{self.url}: the line closed during bring-up")
+            self.clock.sleep(0.02)
+        with self.guard._lock:
+            try:
+                fit = bt.calibrate(min_span_s=0.8 * self.th.clock_measure_s)
+            except BaseClockError as exc:
+                raise UsageError(f"{self.url}: {exc}; refusing to start (nothing has moved)") from None
+            need = {"sonar": self.th.sonar_stale_s, "odometry0": self.th.odometry_stale_s,
+                    "odometry1": self.th.odometry_stale_s, "bumpers": self.th.bumper_stale_s}
+            for name, limit in need.items():
+                p = fit.periods_s.get(name)
+                if p is None or p > limit / 2:
+                    got = "no two distinct timestamps" if p is None else f"a report every {p:.3f} s"
+                    raise UsageError(f"{self.url}: the base sends {name} {got} (base clock {fit.unit_name}); "
+                                     f"the guards need one at least every {limit / 2:g} s; refusing to start")
+            # what was received before the unit was known keeps its receive time (never less strict)
+        self.clock_fit = fit
 
     # -- lifecycle ---------------------------------------------------------------------
     def close(self) -> None:
@@ -139,6 +198,7 @@ class Bridge:
             pass
         g = getattr(self, "guard", None)
         link = getattr(self, "link", None)
+        emu = getattr(self, "emulator", None)
         if g is not None and link is not None:
             g.emergency_stop("close")
             for frame in (rflex.sonar_run(False), rflex.odometry_request(0), rflex.dio_request(0),
@@ -151,6 +211,8 @@ class Bridge:
             g.shutdown()
         if link is not None:
             link.close()
+        if emu is not None:
+            emu.stop()
 
     def __enter__(self) -> "Bridge":
         return self
@@ -184,6 +246,8 @@ class Bridge:
                              [float(v) if math.isfinite(v) else 0.0 for v in snap.odometry],
                              self.robot, SOURCE, ["odometry"])
         header["time_limit_s"] = limit
+        if self.clock_fit is not None:
+            header["base_clock"] = self.clock_fit.header()
         log = RunLogWriter(log_path, header) if log_path is not None else None
         try:
             return self._case(controller, case, log, limit, period, on_period,
@@ -205,11 +269,12 @@ class Bridge:
         except SafetyStop as exc:
             msg = str(exc)
             snap = g.snapshot()
-            reason = ("sonar_abort" if "abort distance" in msg else "bump" if "bumper" in msg
-                      else "link_lost" if "link" in msg else "watchdog")
+            cause = exc.reason if isinstance(exc.reason, Cause) else Cause.NOT_READY
+            reason = cause.end_reason
             if log is not None:
                 log.end(0.0, reason, 0.0, sonar=snap.sonar if snap.complete else None, detail=msg)
-            return CaseResult(case, reason, 0.0, 0.0, 0, msg, counts_as_evaluation(reason, msg), log_path)
+            return CaseResult(case, reason, 0.0, 0.0, 0, msg, counts_as_evaluation(reason, msg, cause), log_path,
+                              cause=cause)
         t0 = self.clock.now()
         rot = 0.0
         k = 0
@@ -218,9 +283,9 @@ class Bridge:
         reached_limit = False
         while True:
             target = t0 + k * period
-            wait = (target - self.clock.now()) / self.clock.scale
+            wait = target - self.clock.now()
             if wait > 0:
-                self._wake.wait(wait)
+                self.clock.wait(self._wake, wait)
             self._wake.clear()              # the guard's state, not the event, says what happened
             if g.tripped or not g.armed:
                 break
@@ -235,7 +300,7 @@ class Bridge:
             try:
                 turn = float(controller.step(snap.sonar))
             except Exception as exc:  # noqa: BLE001 - the controller died: stop, then report
-                g.trip("error", f"controller raised {type(exc).__name__}: {exc}")
+                g.trip(Cause.CONTROLLER_RAISED, f"controller raised {type(exc).__name__}: {exc}")
                 break
             sent, turn_c, speed_c, clamped = g.command(turn, self.robot.speed_mps, token)
             if not sent:
@@ -250,15 +315,16 @@ class Bridge:
         # under the guard's lock: the state flips to tripped before the abort is recorded
         new = g.aborts_since(n_aborts)
         ab = new[-1] if new else None
+        cause = None
         if ab is not None:
-            reason, detail = ab.reason, ab.detail
+            reason, detail, cause = ab.reason, ab.detail, ab.cause
             t_end = max(0.0, min(limit, ab.t_detect - t0))
         elif reached_limit:
             g.disarm("end of case")
             t_end = limit
         else:                               # stopped without an abort record: never call it a survival
             g.emergency_stop("case loop ended early")
-            reason = "watchdog"
+            reason, cause = "watchdog", Cause.NOT_READY
             detail = "the case loop ended early: " + (g.events[-1][2] if g.events else "unknown")
             t_end = max(0.0, min(limit, self.clock.now() - t0))
             g._event("case_ended_early", detail)
@@ -268,8 +334,8 @@ class Bridge:
                 extra["stop_latency_s"] = max(0.0, ab.t_stop_sent - ab.t_detect)
             log.end(t_end, reason, t_end, sonar=ab.sonar if ab is not None else None,
                     detail=detail or None, **extra)
-        return CaseResult(case, reason, t_end, rot, k, detail, counts_as_evaluation(reason, detail),
-                          log_path, ab, g.clamped - clamped0)
+        return CaseResult(case, reason, t_end, rot, k, detail, counts_as_evaluation(reason, detail, cause),
+                          log_path, ab, g.clamped - clamped0, cause)
 
     # -- the paper's reposition ----------------------------------------------------------------
     def reposition(self, distance_m: float = REPOSITION_M) -> RepositionResult:
@@ -317,3 +383,19 @@ class Bridge:
                 break
         g.disarm("end of reposition")
         return RepositionResult(ok, s.odo_turn_rad - turn0, s.odo_dist_m - dist0, detail)
+
+
+def make_emulator(spec: "lockstep.EmulateSpec", start_pose=None, robot: config.RobotConfig = config.RobotConfig(),
+                  thresholds: GuardThresholds = GuardThresholds()):
+    """The in-process emulator an ``emulate://`` URL asks for, on its own virtual clock (not started)."""
+    from .emulator import Emulator
+    from .faults import random_faults
+    try:
+        faults = list(spec.faults)
+        if spec.random_faults_per_hour > 0:
+            faults += random_faults(spec.random_faults_per_hour, spec.seed)
+        return Emulator(spec.env, start_pose=start_pose, robot=robot, effects=spec.effects or (), seed=spec.seed,
+                        transport="lockstep", faults=faults, thresholds=thresholds,
+                        clock_unit_s=spec.clock_unit_s, clock_speed=spec.clock_speed)
+    except (ValueError, OSError) as exc:
+        raise UsageError(f"emulate://{spec.env}: {exc}") from None

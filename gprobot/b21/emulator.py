@@ -9,6 +9,10 @@ It is a complete backend, as strict as the base is documented to be
 * velocity comes only from ``MOT_AXIS_SET_DIR``; a braked base does not move;
   a command outside the base's range (> 1 m/s, > 3 rad/s) is rejected; a host
   frame with a 0x1B inside (bare or as ``1B 00``) is counted as misparsed and dropped;
+* report timestamps count ticks of ``clock_unit_s`` (1 us by default; any of
+  the plausible units, to test that the bridge measures it) from a random
+  32-bit start, at ``clock_speed`` base seconds per robot second (0: a clock
+  that does not advance, < 0: one that runs backwards);
 * the firmware failsafe: no motion command for ``failsafe_s`` stops the base
   (the real interval is unknown, research 4.1);
 * reports are sent as the base does: a ``MOT_SYSTEM_REPORT`` per axis,
@@ -20,6 +24,10 @@ The physics is :class:`gprobot.sim.robot.SimRobot` (one control period per
 step), so the emulated robot moves as the simulator does; ``effects`` (the
 gap-diagnosis effects, a spec string or objects) pass straight through to it,
 which makes a robot that differs from the nominal simulator.
+
+``transport="lockstep"`` puts the emulator on a
+:class:`gprobot.b21.lockstep.VirtualClock` (no thread: each tick is a task on
+the clock; ``start()`` returns a ``lockstep://`` URL for the bridge).
 
 It also keeps the wire record that the fault campaign and the tests audit:
 every motion command received (robot time, axis, velocity), every stop, and a
@@ -77,13 +85,23 @@ class Emulator:
                  sonar_cfg: config.SonarConfig = config.SonarConfig(), effects=(), seed: int = 0,
                  clock: Clock | None = None, time_scale: float = 1.0, transport: str = "pty",
                  tcp_port: int = 0, faults: Sequence[Fault] = (), failsafe_s: float = 0.5,
-                 thresholds: GuardThresholds = GuardThresholds(), audit_slack_s: float = 0.05):
+                 thresholds: GuardThresholds = GuardThresholds(), audit_slack_s: float = 0.05,
+                 clock_unit_s: float = 1e-6, clock_speed: float = 1.0, clock_start: int | None = None):
         from ..sim.robot import SimRobot  # the simulator is the physics
         from ..sim.world import load_world
-        if transport not in ("pty", "tcp"):
-            raise ValueError(f"transport must be 'pty' or 'tcp', got {transport!r}")
+        if transport not in ("pty", "tcp", "lockstep"):
+            raise ValueError(f"transport must be 'pty', 'tcp' or 'lockstep', got {transport!r}")
+        if not (math.isfinite(clock_unit_s) and clock_unit_s > 0):
+            raise ValueError(f"clock unit must be > 0 s per tick, got {clock_unit_s!r}")
+        if not math.isfinite(clock_speed):
+            raise ValueError(f"clock speed must be finite, got {clock_speed!r}")
         self.world = load_world(world) if isinstance(world, str) else world
         self.robot = robot
+        if transport == "lockstep" and clock is None:
+            from .lockstep import VirtualClock
+            clock = VirtualClock()
+        if transport == "lockstep" and not getattr(clock, "virtual", False):
+            raise ValueError("the lockstep transport needs a VirtualClock")
         self.clock = clock or Clock(time_scale)
         self.sim = SimRobot(self.world, robot=robot, sonar=sonar_cfg, effects=effects, seed=seed)
         pose = self.world.start_poses[0] if start_pose is None else start_pose
@@ -94,6 +112,11 @@ class Emulator:
         self.th = thresholds
         self.slack = audit_slack_s
         self.rng = np.random.default_rng(seed)
+        self.clock_unit_s = float(clock_unit_s)
+        self.clock_speed = float(clock_speed)
+        self.clock_start = int(self.rng.integers(0, 2 ** 32)) if clock_start is None else int(clock_start)
+        self._clock_shift_s = 0.0              # accumulated backwards jumps (clock_backwards faults)
+        self._task = None
         self.scripted = list(faults)
         self.records: list[FaultRecord] = []
         self._lock = threading.RLock()
@@ -141,6 +164,14 @@ class Emulator:
 
     # -- lifecycle ------------------------------------------------------------------
     def start(self) -> str:
+        if self.transport == "lockstep":
+            from . import lockstep
+            self.url, self._line = lockstep.open_channel(self.clock)
+            self._line.on_base_rx = self._receive
+            self._conn_ok = True
+            self._next_step = self.clock.now()
+            self._task = self.clock.every(self.robot.control_period_s / GROUPS, self._tick, order=0)
+            return self.url
         if self.transport == "pty":
             self._master, self._slave = os.openpty()
             tty.setraw(self._slave)
@@ -163,6 +194,12 @@ class Emulator:
         return self.url
 
     def stop(self) -> None:
+        if self._task is not None:
+            self.clock.cancel(self._task)
+            self._task = None
+        if self.transport == "lockstep" and self.url is not None:
+            from . import lockstep
+            lockstep.close_channel(self.url)
         self._running.clear()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=2.0)
@@ -188,6 +225,11 @@ class Emulator:
     def _disconnect(self) -> None:
         with self._lock:
             self._conn_ok = False
+            if self.transport == "lockstep":
+                line = getattr(self, "_line", None)
+                if line is not None:
+                    line.closed = True         # the host's next read fails: a lost link
+                return
             if self.transport == "pty":
                 m = getattr(self, "_master", None)
                 if m is not None:
@@ -226,6 +268,9 @@ class Emulator:
             if fault.kind == "disconnect":
                 rec.t_detectable = t
                 self._disconnect()
+            if fault.kind == "clock_backwards":
+                self._clock_shift_s += float(fault.param("jump_s"))
+                rec.extra["first_report"] = True
             return rec
 
     def clear_faults(self) -> None:
@@ -276,13 +321,23 @@ class Emulator:
                 now = self.clock.now()
                 self._accept()
                 self._read(now)
-                self._script(now)
-                while now >= self._next_step:
-                    self._physics(self._next_step)
-                    self._next_step += period
-                self._reports(now)
-                self._ground_truth(now)
-                self.ticks += 1
+                self._tick(now)
+
+    def _tick(self, now: float) -> None:
+        """One emulator tick (a quarter of a control period): faults, physics, reports, ground truth."""
+        with self._lock:
+            self._script(now)
+            while now >= self._next_step - 1e-9:
+                self._physics(self._next_step)
+                self._next_step += self.robot.control_period_s
+            self._reports(now)
+            self._ground_truth(now)
+            self.ticks += 1
+
+    def _receive(self, data: bytes, now: float) -> None:
+        """Lockstep: a host write arrives at the same instant."""
+        with self._lock:
+            self._rx_bytes(data, now)
 
     def _fd(self):
         if not self._conn_ok:
@@ -326,6 +381,9 @@ class Emulator:
             return
         if not data:
             return
+        self._rx_bytes(data, now)
+
+    def _rx_bytes(self, data: bytes, now: float) -> None:
         for pkt in self.framer.feed(data):
             # the firmware misparses 0x1B inside a host frame (research 1.2); whether it would
             # accept "1B 00" is unverified, so a strict base takes neither
@@ -445,9 +503,13 @@ class Emulator:
         raw[self._sonar_now >= self.robot.sonar_limit_m - 1e-9] = rflex.SONAR_NO_ECHO_RAW
         return raw
 
-    @staticmethod
-    def _ts(t: float) -> int:
-        return int(t * 1e6) & 0xFFFFFFFF           # firmware timestamps (us assumed)
+    def _ts(self, t: float) -> int:
+        """The firmware's timestamp at robot time ``t``: ticks of ``clock_unit_s`` from ``clock_start``."""
+        frozen = self.active("clock_freeze", t)
+        if frozen:
+            t = frozen[0].t_start
+        base_s = t * self.clock_speed - self._clock_shift_s
+        return (self.clock_start + int(math.floor(base_s / self.clock_unit_s))) & 0xFFFFFFFF
 
     # -- reports -------------------------------------------------------------------------
     def _reports(self, now: float) -> None:
@@ -545,16 +607,27 @@ class Emulator:
         if damaged:
             return
         self.last_any = now
+        # a report stamped by a frozen clock tells the host no more than one made at the freeze
+        frozen = self.active("clock_freeze", now)
+        made = frozen[0].t_start if frozen else now
+        for r in self.records:
+            if r.kind == "clock_backwards" and r.t_detectable is None and r.t_start <= now:
+                r.t_detectable = now           # the first report stamped behind the previous ones
         for tag in tags:
             if tag[0] == "sonar":
-                self.last_sonar[tag[1]] = now
+                self.last_sonar[tag[1]] = made
             elif tag[0] == "odo":
-                self.last_odo[tag[1]] = now
+                self.last_odo[tag[1]] = made
             elif tag[0] == "dio":
-                self.last_dio = now
+                self.last_dio = made
         self._detectable_events(tags, now)
 
     def _write(self, data: bytes) -> bool:
+        if self.transport == "lockstep":
+            if self._line.closed:
+                return False
+            self._line.to_host += data         # the host's reader drains it after this tick
+            return True
         try:
             if self.transport == "pty":
                 if self._master is None:
@@ -588,7 +661,8 @@ class Emulator:
         """Faults that make data stale become detectable when some stream goes stale."""
         st = None
         for r in self.records:
-            if r.t_detectable is not None or r.kind not in ("drop", "corrupt", "delay", "stall", "dead_sonar"):
+            if r.t_detectable is not None or r.kind not in ("drop", "corrupt", "delay", "stall", "dead_sonar",
+                                                            "clock_freeze"):
                 continue
             if now < r.t_start:
                 continue

@@ -22,6 +22,8 @@ kind                what the emulated base does                                 
 ``near_obstacle``   something the sonar sees appears close to one transducer    ``sonar`` (12), ``range_m`` (0.30)
 ``invisible``       an obstacle the sonars cannot see, ``distance_m`` ahead:    ``distance_m`` (0.03)
                     the robot runs into it (contact -> bumper, motion blocked)
+``clock_freeze``    the report timestamps stop advancing (reports go on)        -
+``clock_backwards`` the report timestamps jump back by ``jump_s``, then go on   ``jump_s`` (1.0)
 ==================  ==========================================================  ==================
 
 ``stream`` is one of ``all``, ``sonar``, ``odometry``, ``dio``.
@@ -35,12 +37,13 @@ from dataclasses import dataclass, field
 from ..errors import UsageError
 
 KINDS = ("drop", "corrupt", "delay", "stall", "freeze_sonar", "dead_sonar", "disconnect", "bump",
-         "near_obstacle", "invisible")
+         "near_obstacle", "invisible", "clock_freeze", "clock_backwards")
 STREAMS = ("all", "sonar", "odometry", "dio")
 _DEFAULTS = {
     "drop": {"p": 1.0}, "corrupt": {"p": 0.02}, "delay": {}, "stall": {"stream": "all"},
     "freeze_sonar": {}, "dead_sonar": {"sonar": 12}, "disconnect": {}, "bump": {"address": 0x40},
     "near_obstacle": {"sonar": 12, "range_m": 0.30}, "invisible": {"distance_m": 0.03},
+    "clock_freeze": {}, "clock_backwards": {"jump_s": 1.0},
 }
 
 
@@ -97,3 +100,33 @@ def parse_fault(spec: str) -> Fault:
                      float(m.group("dur")) if m.group("dur") else math.inf, params)
     except ValueError as exc:
         raise UsageError(f"bad fault {spec!r}: {exc}") from None
+
+
+#: faults certain to stop a case for a reason that is not a fitness evaluation (data, link, clock):
+#: the random faults of an emulated evolution, each one a pause that ``--resume`` must survive
+STOPPING = (("stall", {"stream": "all"}), ("stall", {"stream": "sonar"}), ("stall", {"stream": "odometry"}),
+            ("stall", {"stream": "dio"}), ("dead_sonar", {}), ("drop", {"p": 1.0}), ("corrupt", {"p": 0.3}),
+            ("disconnect", {}), ("clock_freeze", {}), ("clock_backwards", {}))
+
+
+def random_stopping_fault(rng, horizon_s: float) -> Fault:
+    """One fault of :data:`STOPPING`, at a uniform moment in ``[0, horizon_s)`` after the first motion."""
+    kind, params = STOPPING[int(rng.integers(len(STOPPING)))]
+    params = dict(params)
+    if kind == "dead_sonar":
+        params["sonar"] = int(rng.integers(1, 25))
+    return Fault(kind, at_s=float(rng.uniform(0.0, horizon_s)), params=params)
+
+
+def random_faults(rate_per_hour: float, seed: int, horizon_s: float = 3600.0) -> list[Fault]:
+    """Stopping faults at Poisson moments (``rate_per_hour``) over ``horizon_s`` after the first motion."""
+    import numpy as np
+    rng = np.random.default_rng([int(seed), 0xFA17])
+    out, t = [], 0.0
+    while rate_per_hour > 0:
+        t += float(rng.exponential(3600.0 / rate_per_hour))
+        if t >= horizon_s:
+            break
+        f = random_stopping_fault(rng, 1.0)
+        out.append(Fault(f.kind, at_s=t, params=f.params))
+    return out

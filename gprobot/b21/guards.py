@@ -52,13 +52,23 @@ import numpy as np
 
 from .. import config
 from ..errors import SafetyStop
+from ..runlog import END_REASONS
 from . import rflex
+from .baseclock import BaseTime
+from .reasons import Cause, Stale, as_cause
 
 DEG = math.pi / 180.0
 
 
 class Clock:
-    """Monotonic robot time in seconds, optionally ``scale`` times faster than the wall."""
+    """Monotonic robot time in seconds, optionally ``scale`` times faster than the wall.
+
+    The seam between real and virtual time: everything that waits goes through
+    :meth:`sleep`, :meth:`sleep_until` or :meth:`wait`;
+    :class:`gprobot.b21.lockstep.VirtualClock` has the same methods.
+    """
+
+    virtual = False
 
     def __init__(self, scale: float = 1.0):
         if not (isinstance(scale, (int, float)) and math.isfinite(scale) and scale > 0):
@@ -75,6 +85,10 @@ class Clock:
 
     def sleep_until(self, t: float) -> None:
         self.sleep(t - self.now())
+
+    def wait(self, event: threading.Event, robot_s: float) -> bool:
+        """Wait up to ``robot_s`` for ``event``; True if it was set."""
+        return event.wait(max(0.0, robot_s) / self.scale)
 
 
 @dataclass(frozen=True)
@@ -103,6 +117,7 @@ class GuardThresholds:
     max_speed_mps: float = 0.10          # hard limit: the paper's constant speed (3.1)
     reposition_clear_m: float = 0.40     # while repositioning, sonars facing the travel must stay above this
     reposition_sector_rad: float = 45 * DEG   # ... those within this angle of the travel direction (choice)
+    clock_measure_s: float = 1.0         # bring-up: reports over this long fix the base clock's unit
     offset_window_s: float = 10.0        # the host-base clock offset is the smallest receive delay seen
                                          # within this window (long against any starvation, short
                                          # against crystal drift: 50 ppm x 10 s = 0.5 ms)
@@ -114,19 +129,20 @@ class GuardThresholds:
                 raise ValueError(f"GuardThresholds.{f} must be a positive number, got {v!r}")
 
 
-REASONS = ("sonar_abort", "bump", "watchdog", "link_lost", "operator", "error")
+REASONS = tuple(r for r in END_REASONS if r != "time_limit")   # the trips' run-log reasons (one list)
 
 
 @dataclass(frozen=True)
 class Abort:
     """One latched trip: why, when it became detectable, when the stop was written."""
 
-    reason: str
-    detail: str
+    reason: str            # the run-log end reason (``cause.end_reason``)
+    detail: str            # for people; code decides on ``cause``
     t_detect: float        # robot time the condition became detectable (e.g. last report + threshold)
     t_trip: float          # robot time the guard tripped
     t_stop_sent: float     # robot time the stop frames were handed to the link (nan if the write failed)
     sonar: tuple | None    # the 24 readings at the trip (m), if any
+    cause: Cause | None = None   # the typed condition (reasons.Cause)
 
 
 @dataclass(frozen=True)
@@ -139,50 +155,6 @@ class Snapshot:
     bump: bool
     odometry: np.ndarray       # float64[3] in the environment frame, or NaN
     complete: bool             # all 24 sonars, both odometry axes and a bumper report seen
-
-
-class BaseTime:
-    """Maps the base's report timestamps onto the host clock, for judging freshness.
-
-    Why: a report's *receive* time is late whenever the host process was
-    starved, so a stream judged by receive time looks fresher than it is (the
-    campaign's 'one sonar goes dead' miss).  The rFLEX reports carry the
-    base's own timestamp (research 1.6; microseconds assumed, as the report
-    periods, b21.md point 3).  ``t_rx - ts = offset + delay`` with delay >= 0,
-    so the smallest ``t_rx - ts`` over a window estimates ``offset`` (plus the
-    minimum delay, a few ms).  The data time of a report is
-    ``min(t_rx, ts + offset_est)``: never later than its receive time, so
-    freshness judged this way is never less strict than by receive time,
-    whatever the timestamps do (a frozen or slow base clock makes the data look
-    old: a safe stop; a fast one only lowers the estimate).
-    """
-
-    US = 1e-6                                  # seconds per timestamp unit (assumed, b21.md point 3)
-
-    def __init__(self, window_s: float = 10.0):
-        self.window_s = float(window_s)
-        self._last_raw: int | None = None
-        self._base_s = 0.0                     # unwrapped base seconds of the last timestamp
-        self._mins: deque = deque()            # (t_rx, t_rx - ts), delays increasing: a sliding minimum
-        self.offset_s = math.nan
-
-    def data_time(self, ts_raw: int, t_rx: float) -> float:
-        """Host time at which the base made the report stamped ``ts_raw``, received at ``t_rx``."""
-        raw = int(ts_raw) & 0xFFFFFFFF
-        if self._last_raw is None:
-            self._base_s = raw * self.US
-        else:                                  # unwrap the 32-bit counter (wraps every 71.6 min)
-            self._base_s += _delta32(raw, self._last_raw) * self.US
-        self._last_raw = raw
-        d = t_rx - self._base_s
-        q = self._mins
-        while q and q[-1][1] >= d:
-            q.pop()
-        q.append((t_rx, d))
-        while q[0][0] < t_rx - self.window_s:
-            q.popleft()
-        self.offset_s = q[0][1]
-        return min(t_rx, self._base_s + self.offset_s)
 
 
 class SensorState:
@@ -278,6 +250,15 @@ def _delta32(a: int, b: int) -> int:
     return ((a - b + 2 ** 31) % 2 ** 32) - 2 ** 31
 
 
+def _stream(rep) -> str:
+    """The stream a report belongs to, for the clock measurement (per-stream order and period)."""
+    if isinstance(rep, rflex.MotReport):
+        return f"odometry{rep.axis}"
+    if isinstance(rep, rflex.DioReport):
+        return "bumpers"
+    return "sonar"
+
+
 _DISARMED, _ARMED, _TRIPPED = "disarmed", "armed", "tripped"
 
 
@@ -297,7 +278,7 @@ class Guard:
         self.robot = robot
         self.th = thresholds
         self.sensors = SensorState(robot, start_pose)
-        self.base_time = BaseTime(thresholds.offset_window_s)
+        self.base_time = BaseTime(thresholds.offset_window_s)   # unit measured at bring-up (calibrate)
         self.bearings = config.sonar_bearings_rad()
         self._lock = threading.RLock()
         self._state = _DISARMED
@@ -319,6 +300,7 @@ class Guard:
         self._wake = threading.Event()
         self._stop_thread = threading.Event()
         self._thread: threading.Thread | None = None
+        self._task = None
         self.on_trip = on_trip
 
     # -- state -------------------------------------------------------------------
@@ -344,26 +326,36 @@ class Guard:
         self.events.append((self.clock.now(), kind, detail))
 
     # -- the watchdog thread -----------------------------------------------------------
-    def start(self) -> None:
-        if self._thread is None:
-            self._thread = threading.Thread(target=self._watchdog, name="b21-guard-watchdog", daemon=True)
-            self._thread.start()
-
     def shutdown(self) -> None:
+        if self._task is not None:
+            self.clock.cancel(self._task)
+            self._task = None
         self._stop_thread.set()
         self._wake.set()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=1.0)
+
+    def start(self) -> None:
+        if self._thread is not None or self._task is not None:
+            return
+        if getattr(self.clock, "virtual", False):      # lockstep: a task on the virtual clock
+            self._task = self.clock.every(self.th.watchdog_tick_s, self._tick, order=2, host=True)
+            return
+        self._thread = threading.Thread(target=self._watchdog, name="b21-guard-watchdog", daemon=True)
+        self._thread.start()
+
+    def _tick(self, t: float) -> None:
+        try:
+            self.check(t)
+        except Exception as exc:  # noqa: BLE001 - the watchdog must never die silently
+            self.trip(Cause.GUARD_FAILED, f"guard watchdog failed: {exc!r}")
 
     def _watchdog(self) -> None:
         tick = self.th.watchdog_tick_s / self.clock.scale
         while not self._stop_thread.is_set():
             self._wake.wait(tick)
             self._wake.clear()
-            try:
-                self.check(self.clock.now())
-            except Exception as exc:  # noqa: BLE001 - the watchdog must never die silently
-                self.trip("error", f"guard watchdog failed: {exc!r}")
+            self._tick(self.clock.now())
 
     def request_operator_stop(self, why: str = "operator stop") -> None:
         """Safe from a signal handler: the watchdog thread does the stop at its next wake-up (now)."""
@@ -383,7 +375,10 @@ class Guard:
             if isinstance(rep, (rflex.SonarReport, rflex.MotReport, rflex.DioReport)):
                 # freshness and the frozen window go by when the base made the report, not by
                 # when a possibly starved reader got to it (BaseTime); detection stays at t
-                td = self.base_time.data_time(rep.timestamp, t)
+                td = self.base_time.data_time(rep.timestamp, t, _stream(rep))
+                if self.base_time.backwards is not None and self._state == _ARMED:
+                    self.trip(Cause.BASE_CLOCK, f"the base's report clock jumped "
+                              f"{-self.base_time.backwards[1]:.3f} s backwards", t_detect=t)
             if isinstance(rep, rflex.SonarReport):
                 idx = s.on_sonar(rep, td)
                 if idx:
@@ -401,12 +396,12 @@ class Guard:
             w0 = t - self.th.bad_packet_window_s
             self._bad_times = [x for x in self._bad_times if x >= w0]
             if len(self._bad_times) >= self.th.bad_packet_burst and self._state == _ARMED:
-                self.trip("link_lost", f"{len(self._bad_times)} bad rFLEX frames within "
+                self.trip(Cause.BAD_FRAMES, f"{len(self._bad_times)} bad rFLEX frames within "
                           f"{self.th.bad_packet_window_s:g} s", t_detect=t)
 
     def on_link_lost(self, exc: BaseException | str, t: float) -> None:
         with self._lock:
-            self.trip("link_lost", f"link lost: {exc}", t_detect=t)   # still try to write the stop
+            self.trip(Cause.LINK_DOWN, f"link lost: {exc}", t_detect=t)   # still try to write the stop
             self._link_dead = True
 
     # -- checks -------------------------------------------------------------------------
@@ -417,7 +412,7 @@ class Guard:
         lim = self.th.abort_range_m
         for i in idx:
             if s.sonar_m[i] < lim and self._sonar_counts(i):
-                self.trip("sonar_abort", f"sonar {i + 1} reads {s.sonar_m[i]:.3f} m < {lim:g} m", t_detect=t)
+                self.trip(Cause.SONAR_RANGE, f"sonar {i + 1} reads {s.sonar_m[i]:.3f} m < {lim:g} m", t_detect=t)
                 return
 
     def _sonar_counts(self, i: int) -> bool:
@@ -435,7 +430,7 @@ class Guard:
         if self._mode != "case":
             pressed = pressed - self._tolerated_bumpers
         if pressed:
-            self.trip("bump", "bumper " + ",".join(f"0x{a:02X}" for a in sorted(pressed)) + " pressed",
+            self.trip(Cause.BUMPER, "bumper " + ",".join(f"0x{a:02X}" for a in sorted(pressed)) + " pressed",
                       t_detect=t)
 
     def _check_frozen(self, t: float) -> None:
@@ -454,10 +449,10 @@ class Guard:
             moved = abs(s.odo_dist_m - ref[2]) >= self.th.frozen_motion_m
             turned = abs(s.odo_turn_rad - ref[3]) >= self.th.frozen_turn_rad
             if moved or turned:
-                self.trip("watchdog", f"sonar frozen: all 24 ranges unchanged for {t - ref[1]:.2f} s "
+                self.trip(Cause.SONAR_FROZEN, f"sonar frozen: all 24 ranges unchanged for {t - ref[1]:.2f} s "
                           "while the robot moved", t_detect=t)
 
-    def _frozen_by_time(self, t: float) -> tuple[str, float] | None:
+    def _frozen_by_time(self, t: float) -> Stale | None:
         """No sonar change seen for ``frozen_sonar_s`` (data time) while the robot moved.
 
         The packet-driven check above confirms a freeze only when the next sonar
@@ -471,30 +466,35 @@ class Guard:
             return None
         if abs(s.odo_dist_m - ref[2]) >= self.th.frozen_motion_m or \
                 abs(s.odo_turn_rad - ref[3]) >= self.th.frozen_turn_rad:
-            return (f"sonar frozen: no change in the 24 ranges for {t - ref[1]:.2f} s while the robot moved",
-                    ref[1] + self.th.frozen_sonar_s)
+            return Stale(Cause.SONAR_FROZEN,
+                         f"sonar frozen: no change in the 24 ranges for {t - ref[1]:.2f} s while the robot moved",
+                         ref[1] + self.th.frozen_sonar_s)
         return None
 
-    def stale(self, t: float) -> tuple[str, float] | None:
-        """The first stale stream as (detail, time it became stale), or None."""
+    def stale(self, t: float) -> Stale | None:
+        """The first stale stream (typed, with the time it became stale), or None."""
         s = self.sensors
         th = self.th
         if self._link_dead:
-            return "link is down", t
+            return Stale(Cause.LINK_DOWN, "link is down", t)
         if t - s.last_rx_t > th.link_silence_s:
-            return f"no valid rFLEX packet for {t - s.last_rx_t:.3f} s", s.last_rx_t + th.link_silence_s
+            return Stale(Cause.LINK_SILENT, f"no valid rFLEX packet for {t - s.last_rx_t:.3f} s",
+                         s.last_rx_t + th.link_silence_s)
         age = t - s.sonar_t
         if (age > th.sonar_stale_s).any():
             i = int(np.argmax(age))
-            return (f"sonar {i + 1} stale ({age[i]:.3f} s > {th.sonar_stale_s:g} s)",
-                    float(s.sonar_t[i] + th.sonar_stale_s))
+            return Stale(Cause.SONAR_STALE, f"sonar {i + 1} stale ({age[i]:.3f} s > {th.sonar_stale_s:g} s)",
+                         float(s.sonar_t[i] + th.sonar_stale_s))
         oage = t - s.odo_t
         if (oage > th.odometry_stale_s).any():
             a = int(np.argmax(oage))
-            return (f"odometry axis {a} stale ({oage[a]:.3f} s > {th.odometry_stale_s:g} s)",
-                    float(s.odo_t[a] + th.odometry_stale_s))
+            return Stale(Cause.ODOMETRY_STALE,
+                         f"odometry axis {a} stale ({oage[a]:.3f} s > {th.odometry_stale_s:g} s)",
+                         float(s.odo_t[a] + th.odometry_stale_s))
         if t - s.bump_t > th.bumper_stale_s:
-            return f"bumper reports stale ({t - s.bump_t:.3f} s > {th.bumper_stale_s:g} s)", s.bump_t + th.bumper_stale_s
+            return Stale(Cause.BUMPER_STALE,
+                         f"bumper reports stale ({t - s.bump_t:.3f} s > {th.bumper_stale_s:g} s)",
+                         s.bump_t + th.bumper_stale_s)
         return None
 
     def check(self, t: float) -> None:
@@ -502,19 +502,18 @@ class Guard:
         with self._lock:
             if self._pending_operator is not None:
                 why, self._pending_operator = self._pending_operator, None
-                self.trip("operator", why, t_detect=t)
+                self.trip(Cause.OPERATOR, why, t_detect=t)
             if self._state == _ARMED:
                 st = self.stale(t) or self._frozen_by_time(t)
                 if st is not None:
-                    self.trip("link_lost" if ("link" in st[0] or "packet" in st[0]) else "watchdog",
-                              st[0], t_detect=st[1])
+                    self.trip(st.cause, st.detail, t_detect=st.t)
                 elif self._control_start is not None and \
                         t - self._control_start > self.th.overrun_factor * self.robot.control_period_s:
-                    self.trip("watchdog", f"controller overran its period "
+                    self.trip(Cause.CONTROLLER_OVERRUN, f"controller overran its period "
                               f"({t - self._control_start:.3f} s > {self.robot.control_period_s:g} s)",
                               t_detect=self._control_start + self.th.overrun_factor * self.robot.control_period_s)
                 elif t - self._last_command_t > self.th.command_timeout_s:
-                    self.trip("watchdog", f"no controller command for {t - self._last_command_t:.3f} s",
+                    self.trip(Cause.NO_COMMAND, f"no controller command for {t - self._last_command_t:.3f} s",
                               t_detect=self._last_command_t + self.th.command_timeout_s)
             elif self._state == _TRIPPED and t - self._last_stop_t >= self.th.stop_repeat_s:
                 self._send_stop(brake=True)
@@ -530,7 +529,7 @@ class Guard:
             self._link_dead = True
             self._event("write_failed", repr(exc))
             if self._state != _TRIPPED:
-                self.trip("link_lost", f"write failed: {exc}")
+                self.trip(Cause.WRITE_FAILED, f"write failed: {exc}")
             return False
 
     def _send_stop(self, brake: bool) -> bool:
@@ -540,10 +539,13 @@ class Guard:
             ok = self._send(rflex.brake_set()) and ok
         return ok
 
-    def trip(self, reason: str, detail: str, t_detect: float | None = None) -> Abort | None:
-        """Latch a stop: stop both axes and brake now.  Later trips while latched are recorded as events."""
-        if reason not in REASONS:
-            raise ValueError(f"unknown trip reason {reason!r}")
+    def trip(self, cause, detail: str, t_detect: float | None = None) -> Abort | None:
+        """Latch a stop: stop both axes and brake now.  Later trips while latched are recorded as events.
+
+        ``cause``: a :class:`~gprobot.b21.reasons.Cause` (or a run-log end reason, which
+        takes that reason's generic cause)."""
+        cause = as_cause(cause)
+        reason = cause.end_reason
         with self._lock:
             t = self.clock.now()
             if self._state == _TRIPPED:
@@ -556,7 +558,7 @@ class Guard:
             t_sent = self.clock.now() if ok else math.nan
             s = self.sensors
             sonar = tuple(float(v) for v in s.sonar_m) if np.isfinite(s.sonar_m).all() else None
-            ab = Abort(reason, detail, t if t_detect is None else min(t_detect, t), t, t_sent, sonar)
+            ab = Abort(reason, detail, t if t_detect is None else min(t_detect, t), t, t_sent, sonar, cause)
             if was == _ARMED:
                 self.aborts.append(ab)
             self._event("trip" if was == _ARMED else "trip_unarmed", f"{reason}: {detail}")
@@ -585,25 +587,30 @@ class Guard:
             t = self.clock.now()
             s = self.sensors
             if self._link_dead:
-                raise SafetyStop("cannot start motion: the link is down")
+                raise SafetyStop("cannot start motion: the link is down", reason=Cause.LINK_DOWN)
             if not s.complete():
-                raise SafetyStop("cannot start motion: not every sensor stream has reported yet")
+                raise SafetyStop("cannot start motion: not every sensor stream has reported yet",
+                                 reason=Cause.NOT_READY)
             st = self.stale(t)
             if st is not None:
-                raise SafetyStop(f"cannot start motion: {st[0]}")
+                raise SafetyStop(f"cannot start motion: {st.detail}", reason=st.cause)
+            if self.base_time.backwards is not None:
+                raise SafetyStop("cannot start motion: the base's report clock ran backwards",
+                                 reason=Cause.BASE_CLOCK)
             if mode == "case":
                 m = float(np.min(s.sonar_m))
                 if m < self.th.abort_range_m:
                     i = int(np.argmin(s.sonar_m))
                     raise SafetyStop(f"cannot start motion: sonar {i + 1} reads {m:.3f} m, "
-                                     f"inside the {self.th.abort_range_m:g} m abort distance")
+                                     f"inside the {self.th.abort_range_m:g} m abort distance",
+                                     reason=Cause.SONAR_RANGE)
                 if s.bump:
-                    raise SafetyStop("cannot start motion: a bumper is pressed")
+                    raise SafetyStop("cannot start motion: a bumper is pressed", reason=Cause.BUMPER)
             self._mode = mode
             self._translating = False
             self._tolerated_bumpers = s.pressed() if mode == "reposition" else frozenset()
             if not self._send(rflex.brake_release()):
-                raise SafetyStop("cannot start motion: the link is down")
+                raise SafetyStop("cannot start motion: the link is down", reason=Cause.WRITE_FAILED)
             self._state = _ARMED
             self._last_command_t = t
             self._control_start = None
@@ -629,10 +636,13 @@ class Guard:
                 self.rejected += 1
                 return False, turn_rps, speed_mps, False
             self._control_start = None
+            if self._pending_operator is not None:     # a signal arrived in this period
+                why, self._pending_operator = self._pending_operator, None
+                self.trip(Cause.OPERATOR, why, t_detect=t)
+                return False, turn_rps, speed_mps, False
             st = self.stale(t) or self._frozen_by_time(t)
             if st is not None:
-                self.trip("link_lost" if ("link" in st[0] or "packet" in st[0]) else "watchdog",
-                          st[0], t_detect=st[1])
+                self.trip(st.cause, st.detail, t_detect=st.t)
                 return False, turn_rps, speed_mps, False
             turn, speed, clamped = self.clamp(turn_rps, speed_mps)
             if clamped:
@@ -644,7 +654,7 @@ class Guard:
                     front = np.abs(self.bearings) <= self.th.reposition_sector_rad
                     m = float(np.min(self.sensors.sonar_m[front]))
                     if m < self.th.reposition_clear_m:
-                        self.trip("sonar_abort", f"reposition: front sonar reads {m:.3f} m", t_detect=t)
+                        self.trip(Cause.SONAR_RANGE, f"reposition: front sonar reads {m:.3f} m", t_detect=t)
                         return False, turn, speed, clamped
             if not self._send(rflex.velocity(speed, turn)):
                 return False, turn, speed, clamped
@@ -671,6 +681,6 @@ class Guard:
         """Stop + brake whatever the state (used by close, atexit and finally blocks)."""
         with self._lock:
             if self._state == _ARMED:
-                self.trip("operator", why)
+                self.trip(Cause.OPERATOR, why)
             else:
                 self._send_stop(brake=True)

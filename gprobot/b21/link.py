@@ -21,6 +21,11 @@ a pty) ends the thread and calls ``on_lost`` once.  As in pyserial's
 ``ReaderThread``, the port I/O and the user callbacks have separate ``try``
 blocks, so a failing callback cannot look like a lost link and vice versa.
 
+On a :class:`gprobot.b21.lockstep.VirtualClock` (a ``lockstep://`` URL, an
+emulator in the same process) there is no reader thread: :meth:`Link.poll`
+runs after every emulator tick and hands over everything the base sent, so
+the bridge has had each report before the base goes on.
+
 Raises: :class:`gprobot.errors.UsageError` when the port cannot be opened
 (a wrong URL, no such device, busy); :class:`LinkError` when writing fails.
 """
@@ -36,6 +41,7 @@ import serial
 
 from ..errors import UsageError
 from . import rflex
+from . import lockstep
 from .guards import Clock
 
 BAUD = 115200      # research 1.1
@@ -60,6 +66,12 @@ class Link:
         self.bytes_out = 0
         self.callback_errors = 0
         self._write_timeout_s = write_timeout_s
+        self._hook = None
+        if url.startswith(lockstep.SCHEME):
+            self.serial = lockstep.open_host(url)
+            self._plain_posix = False
+            self._thread = None
+            return
         try:
             ser = serial.serial_for_url(url, do_not_open=True, baudrate=BAUD, bytesize=serial.EIGHTBITS,
                                         parity=serial.PARITY_NONE, stopbits=serial.STOPBITS_ONE,
@@ -80,7 +92,26 @@ class Link:
         self._thread = threading.Thread(target=self._read_loop, name="b21-link-reader", daemon=True)
 
     def start(self) -> None:
+        if self._thread is None:                      # lockstep: drained after every base tick
+            if self._hook is None:
+                self._hook = self.clock.after_each(self.poll)
+            return
         self._thread.start()
+
+    def poll(self, t: float | None = None) -> None:
+        """Lockstep: read and dispatch everything waiting (no thread)."""
+        if self._closing.is_set() or self._lost:
+            return
+        ser = self.serial
+        try:
+            n = ser.in_waiting
+            data = ser.read(n) if n else (ser.read(1) if ser.line.closed else b"")
+        except Exception as exc:  # noqa: BLE001 - a closed line ends the link
+            self._lost = True
+            self._on_lost(exc, self.clock.now())
+            return
+        if data:
+            self._dispatch(data, self.clock.now())
 
     @property
     def lost(self) -> bool:
@@ -97,21 +128,23 @@ class Link:
                 break
             if not data:
                 continue
-            t = self.clock.now()
-            self.bytes_in += len(data)
-            before = self.framer.errors
-            pkts = self.framer.feed(data)
-            try:
-                bad = self.framer.errors - before
-                if bad:
-                    self._on_bad(bad, t, "framing/checksum")
-                for p in pkts:
-                    self._on_packet(p, t)
-            except Exception:  # noqa: BLE001 - a callback bug must not kill the reader
-                self.callback_errors += 1
+            self._dispatch(data, self.clock.now())
         if err is not None and not self._closing.is_set():
             self._lost = True
             self._on_lost(err, self.clock.now())
+
+    def _dispatch(self, data: bytes, t: float) -> None:
+        self.bytes_in += len(data)
+        before = self.framer.errors
+        pkts = self.framer.feed(data)
+        try:
+            bad = self.framer.errors - before
+            if bad:
+                self._on_bad(bad, t, "framing/checksum")
+            for p in pkts:
+                self._on_packet(p, t)
+        except Exception:  # noqa: BLE001 - a callback bug must not kill the reader
+            self.callback_errors += 1
 
     def write(self, data: bytes) -> None:
         """Write all of ``data`` within ``write_timeout_s`` or raise :class:`LinkError`."""
@@ -151,11 +184,14 @@ class Link:
         if self._closing.is_set():
             return
         self._closing.set()
+        if self._hook is not None:
+            self.clock.cancel(self._hook)
+            self._hook = None
         try:
             self.serial.cancel_read()
         except Exception:  # noqa: BLE001 - not every URL handler supports it
             pass
-        if self._thread.is_alive() and self._thread is not threading.current_thread():
+        if self._thread is not None and self._thread.is_alive() and self._thread is not threading.current_thread():
             self._thread.join(timeout=1.0)
         try:
             self.serial.close()

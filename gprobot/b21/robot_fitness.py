@@ -22,6 +22,17 @@ lost link, stale data or an operator stop is not an evaluation: the function
 raises :class:`gprobot.errors.SafetyStop` (exit 3), the engine stops, and
 ``gprobot evolve --resume`` continues with that very case.
 
+Against an emulated base (``emulate://ENV?...``, :mod:`gprobot.b21.lockstep`)
+each evaluation gets its own emulator on a virtual clock, set up from the
+evaluation's key alone: the robot placed at the environment's start pose of
+the case (as an operator would), the physics seeded by (seed, generation,
+individual, case), then the paper's reposition and the case, in lockstep.
+Random faults (``random_faults=RATE`` per robot hour) are drawn per attempt
+(the number of ``.unfinished-N`` logs of that evaluation), and only kinds that
+stop a case without counting (stale data, a lost link, a bad clock): so a
+run with faults, stops and resumes gives exactly the result of a run with
+none, and on any machine, under any load.
+
 Fitness per case: ``gprobot.sim.fitness.case_fitness`` (spec: D = t/T,
 R_s = |r_s| / (w t), ``1 - D(1 - sqrt(R_s))``).
 """
@@ -37,6 +48,7 @@ import numpy as np
 from .. import config
 from ..errors import SafetyStop, UsageError
 from ..interpreter import Controller
+from . import lockstep
 from .bridge import Bridge
 from .guards import Clock, GuardThresholds
 
@@ -105,21 +117,52 @@ def make_robot_fitness(port_url: str, out_dir, cases: int = 2, env_name: str = "
     limit = robot.time_limit_s if time_limit_s is None else float(time_limit_s)
     case_robot = config.RobotConfig(**{**config.to_dict(robot), "time_limit_s": limit})
     state: dict = {"bridge": None}
+    emulated = port_url.startswith(lockstep.EMULATE)
+    spec = lockstep.parse_emulate_url(port_url) if emulated else None
+    n_poses = len(world.start_poses)
 
     def bridge() -> Bridge:
         if state["bridge"] is None:
             state["bridge"] = Bridge(port_url, robot=robot, thresholds=thresholds, start_pose=pose,
-                                     clock=Clock(time_scale))
+                                     clock=None if port_url.startswith(lockstep.SCHEME) else Clock(time_scale))
         return state["bridge"]
 
-    def log_path(g: int, i: int, c: int) -> Path:
+    def log_path(g: int, i: int, c: int) -> tuple[Path, int]:
+        """The log of (g, i, c) and the attempt number (how many unfinished logs it has)."""
         p = out_dir / "robot_logs" / f"g{g:03d}" / f"i{i:03d}_c{c}.jsonl"
         if p.exists():                              # left by an evaluation that did not finish
             k = 1
             while p.with_suffix(f".unfinished-{k}").exists():
                 k += 1
             p.rename(p.with_suffix(f".unfinished-{k}"))
-        return p
+        k = 0
+        while p.with_suffix(f".unfinished-{k + 1}").exists():
+            k += 1
+        return p, k
+
+    def emulated_case(sexpr: str, g: int, i: int, c: int, path: Path, attempt: int):
+        """One evaluation on its own emulator, set up from (seed, g, i, c) alone; faults per attempt."""
+        from .emulator import Emulator
+        from .faults import random_stopping_fault
+        key = [int(spec.seed), int(g), int(i), int(c)]
+        pose = world.start_poses[c % n_poses]
+        faults = list(spec.faults)
+        if spec.random_faults_per_hour > 0:
+            fr = np.random.default_rng(key + [int(attempt), 0xFA17])
+            if fr.random() < -np.expm1(-spec.random_faults_per_hour * limit / 3600.0):
+                faults.append(random_stopping_fault(fr, limit))
+        unit = spec.clock_unit_s
+        emu = Emulator(world, start_pose=pose, robot=robot, effects=spec.effects or (),
+                       seed=int(np.random.default_rng(key).integers(2 ** 31)), transport="lockstep",
+                       faults=faults, thresholds=thresholds, clock_unit_s=unit, clock_speed=spec.clock_speed)
+        url = emu.start()
+        try:
+            with Bridge(url, robot=robot, thresholds=thresholds, start_pose=pose) as b:
+                if reposition:
+                    b.reposition()
+                return b.run_case(Controller(sexpr, robot.turn_rate_rps), c, path, envd, limit)
+        finally:
+            emu.stop()
 
     def fitness_fn(population, generation: int):
         n = len(population)
@@ -132,26 +175,29 @@ def make_robot_fitness(port_url: str, out_dir, cases: int = 2, env_name: str = "
             for c in range(cases):
                 e = journal.get(generation, i, c, sexpr)
                 if e is None:
-                    b = bridge()
-                    try:
-                        r = b.run_case(Controller(sexpr, robot.turn_rate_rps), c, log_path(generation, i, c),
-                                       envd, limit)
-                    except BaseException:
-                        close()               # Ctrl-C or a bug mid-case: stop + brake now, not at exit
-                        raise
+                    path, attempt = log_path(generation, i, c)
+                    if emulated:
+                        r = emulated_case(sexpr, generation, i, c, path, attempt)
+                    else:
+                        b = bridge()
+                        try:
+                            r = b.run_case(Controller(sexpr, robot.turn_rate_rps), c, path, envd, limit)
+                        except BaseException:
+                            close()           # Ctrl-C or a bug mid-case: stop + brake now, not at exit
+                            raise
                     if not r.counts:
                         raise SafetyStop(f"robot evaluation of generation {generation} individual {i} case {c} "
                                          f"stopped: {r.reason} ({r.detail}); fix it, then resume",
                                          hint="gprobot evolve --resume DIR repeats no finished evaluation")
                     e = {"generation": generation, "individual": i, "case": c, "sexpr": sexpr,
                          "survival_s": r.survival_s, "rotation_sum_rad": r.rotation_sum_rad,
-                         "reason": r.reason,
+                         "reason": r.reason, "attempt": attempt,
                          "raw": case_fitness(r.survival_s, r.rotation_sum_rad, fitness, case_robot),
                          "log": str(r.log_path.relative_to(out_dir)) if r.log_path else None}
                     journal.add(e)
                     if progress is not None:
                         progress(f"g{generation} i{i} c{c}: {r.reason} after {r.survival_s:.1f} s")
-                    if reposition:
+                    if reposition and not emulated:
                         b.reposition()
                 per_raw.append(float(e["raw"]))
                 per_surv.append(float(e["survival_s"]))

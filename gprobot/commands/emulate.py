@@ -31,6 +31,14 @@ def register(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=common.seed_int, default=0, help="seed of faults and effects")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds of robot time")
     p.add_argument("--report", metavar="FILE", help="write the wire record and audit as JSON at exit")
+    p.add_argument("--clock-unit", default="1us", metavar="UNIT",
+                   help="the unit of the report timestamps: 1us (default), 10us, 100us, 1ms, or seconds per tick")
+    p.add_argument("--clock-speed", type=float, default=1.0, metavar="X",
+                   help="base seconds per robot second of the report clock (0: it does not advance, "
+                        "-1: it runs backwards; default 1)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="lockstep needs the emulator in the bridge's process: this option only says how "
+                        "('gprobot run --lockstep', or --port/--robot emulate://ENV)")
 
 
 def report_doc(emu) -> dict:
@@ -55,6 +63,11 @@ def run(args: argparse.Namespace) -> int:
     from ..b21.faults import parse_fault
     from .run import parse_pose
 
+    from ..b21.lockstep import parse_clock_unit
+    if args.lockstep:
+        raise UsageError("a lockstep emulator runs in the bridge's own process: use 'gprobot run PROGRAM --lockstep' "
+                         "or --port emulate://ENV (and 'gprobot evolve --robot emulate://ENV')")
+    unit = parse_clock_unit(args.clock_unit)
     faults = [parse_fault(s) for s in args.fault]
     world = common.load_world_or_fail(args.env)
     if not args.time_scale > 0:
@@ -63,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         emu = Emulator(world, start_pose=parse_pose(args.start_pose), effects=effects or (), seed=args.seed,
                        time_scale=args.time_scale, transport="tcp" if args.tcp is not None else "pty",
-                       tcp_port=args.tcp or 0, faults=faults)
+                       tcp_port=args.tcp or 0, faults=faults, clock_unit_s=unit, clock_speed=args.clock_speed)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     done = threading.Event()

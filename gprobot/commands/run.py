@@ -6,7 +6,12 @@ obstacles, move 15 cm).  A case that ends on a sonar or bumper abort is a
 normal outcome (exit 0); exit 3 means a guard stopped the session (link or
 data lost, an operator stop, SIGINT/SIGTERM); exit 2 is bad input (a wrong
 or busy port, a device that is not a B21r, a log directory that cannot be
-written), and then the robot has not moved.
+written, a base whose report clock fits no unit, does not advance or runs
+backwards), and then the robot has not moved.
+
+``--lockstep`` (or ``--port emulate://ENV?...``) drives an emulated B21r in
+this process on a virtual clock (``gprobot/b21/lockstep.py``): as fast as the
+machine allows, the same result under any load.
 """
 from __future__ import annotations
 
@@ -18,8 +23,14 @@ from . import common
 def register(p: argparse.ArgumentParser) -> None:
     p.add_argument("program", metavar="PROGRAM",
                    help="an s-expression such as '(IFLTE FR FL TL TR)', or a file holding one")
-    p.add_argument("--port", required=True, metavar="URL",
-                   help="the base's serial line: /dev/ttyUSB0, a pty, socket://127.0.0.1:PORT, spy://...")
+    p.add_argument("--port", metavar="URL",
+                   help="the base's serial line: /dev/ttyUSB0, a pty, socket://127.0.0.1:PORT, spy://...; "
+                        "or emulate://ENV?clock_unit=1ms&fault=SPEC&seed=N (an emulator here, in lockstep)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="drive an emulated B21r of --env in this process, in lockstep on a virtual clock "
+                        "(the same as --port emulate://ENV)")
+    p.add_argument("--clock-unit", metavar="UNIT",
+                   help="with --lockstep: the emulated base's timestamp unit, 1us (default), 10us, 100us or 1ms")
     p.add_argument("--cases", type=common.positive_int, default=2, metavar="N",
                    help="fitness cases to drive (default 2, as the paper on the robot)")
     p.add_argument("--log", required=True, metavar="DIR", help="directory for the run logs (one per case)")
@@ -63,6 +74,8 @@ def drive(program_text: str, port: str, cases: int, log_dir, env: str = "corrido
 
     prog = common.parse_program(program_text)
     world = common.load_world_or_fail(env)
+    if not port:
+        raise UsageError("give --port URL (a real base or 'gprobot emulate'), or --lockstep")
     if time_limit_s is not None and not time_limit_s > 0:
         raise UsageError(f"--time-limit must be > 0, got {time_limit_s!r}")
     if not (time_scale > 0):
@@ -82,7 +95,12 @@ def drive(program_text: str, port: str, cases: int, log_dir, env: str = "corrido
     pose = start_pose if start_pose is not None else [float(v) for v in world.start_poses[0]]
     envd = {"name": world.name, "file": str(world.path), "sha256": world.sha256}
 
-    bridge = Bridge(port, start_pose=pose, clock=Clock(time_scale))
+    bridge = Bridge(port, start_pose=pose, clock=None if port.startswith(("emulate://", "lockstep://"))
+                    else Clock(time_scale))
+    if out is not None and bridge.clock_fit is not None:
+        f = bridge.clock_fit
+        print(f"base clock: {f.unit_name} per tick (measured over {f.span_s:.2f} s of reports; "
+              f"odometry every {f.periods_s.get('odometry0', float('nan')):.3f} s)", file=out, flush=True)
     previous = {}
     if install_signals:
         def handler(signum, frame):
@@ -109,8 +127,9 @@ def drive(program_text: str, port: str, cases: int, log_dir, env: str = "corrido
                 if out is not None:
                     print(f"  reposition: {'ok' if rp.ok else 'stopped: ' + rp.detail} "
                           f"(turned {rp.turned_rad:+.2f} rad, moved {rp.moved_m:.3f} m)", file=out, flush=True)
-                if not rp.ok and bridge.guard.tripped and bridge.guard.last_abort is not None \
-                        and bridge.guard.last_abort.reason in ("link_lost", "operator"):
+                ab = bridge.guard.last_abort
+                if not rp.ok and bridge.guard.tripped and ab is not None and ab.cause is not None \
+                        and not ab.cause.counts:
                     stopped = results[-1]
                     break
     finally:
@@ -132,7 +151,19 @@ def drive(program_text: str, port: str, cases: int, log_dir, env: str = "corrido
 
 def run(args: argparse.Namespace) -> int:
     import sys
-    doc = drive(common.read_program(args.program), args.port, args.cases, args.log, args.env,
+    from urllib.parse import quote
+
+    from ..errors import UsageError
+    port = args.port
+    if args.lockstep or args.clock_unit:
+        if port and not port.startswith("emulate://"):
+            raise UsageError("--lockstep and --clock-unit drive an emulator in this process; do not give a --port "
+                             "of a real base with them")
+        if not port:
+            port = f"emulate://{quote(args.env, safe='/')}"
+        if args.clock_unit:
+            port += ("&" if "?" in port else "?") + f"clock_unit={quote(args.clock_unit)}"
+    doc = drive(common.read_program(args.program), port, args.cases, args.log, args.env,
                 parse_pose(args.start_pose), args.time_limit, not args.no_reposition, args.time_scale,
                 install_signals=True, out=None if args.json else sys.stdout)
     if args.json:
