@@ -17,6 +17,7 @@ from ..config import RobotConfig, SonarConfig, sonar_bearings_rad
 from ..interpreter import Program
 from . import effects as effects_mod
 from . import kernel
+from . import memo as memo_mod
 from .fitness import fitness_code
 from .world import World, load_world
 
@@ -87,12 +88,16 @@ class Simulator:
     environment) or an explicit (C, 3) array of start poses.  ``seed`` keys
     the random effects (noise, crosstalk); the nominal simulator is
     deterministic.  ``threads`` (None = numba's default) never changes results.
+    ``memo`` (default on) evaluates batches through the behavioural memo
+    (``memo.py``: each distinct state of a case is simulated once, kept across
+    calls; bit-identical to ``memo=False``), whose tables use at most ``memo_mb``
+    megabytes.
     """
 
     def __init__(self, world: World | str = "corridor", cases: int | np.ndarray = 3,
                  robot: RobotConfig = RobotConfig(), sonar: SonarConfig = SonarConfig(),
                  effects: Sequence[effects_mod.Effect] | str = (), fitness: str = "sqrt",
-                 seed: int = 0, threads: int | None = None):
+                 seed: int = 0, threads: int | None = None, memo: bool = True, memo_mb: float = 256.0):
         self.world = load_world(world) if isinstance(world, str) else world
         if isinstance(cases, (int, np.integer)):
             k = len(self.world.start_poses)
@@ -117,6 +122,19 @@ class Simulator:
         self.threads = threads
         self.rp = robot_params(robot, sonar)
         self.bearings = sonar_bearings_rad()
+        self.memo = bool(memo)
+        if not memo_mb > 0:
+            raise ValueError(f"memo_mb must be positive, got {memo_mb!r}")
+        self.memo_mb = float(memo_mb)
+        self._memo_table = None
+
+    def memo_table(self) -> memo_mod.MemoTable:
+        """The memo tables of this simulator's cases (created on first use)."""
+        if self._memo_table is None:
+            aux = memo_mod.aux_width(self.fx, self.rp, len(self.bearings))
+            per_case = int(self.memo_mb * 1e6 / (memo_mod.MemoTable.bytes_per_node(aux) * self.n_cases))
+            self._memo_table = memo_mod.MemoTable(self.n_cases, aux, max(per_case, self.robot.steps_per_case + 2))
+        return self._memo_table
 
     @property
     def n_cases(self) -> int:
@@ -133,9 +151,14 @@ class Simulator:
             if self.threads is not None:
                 numba.set_num_threads(max(1, min(int(self.threads), numba.config.NUMBA_NUM_THREADS)))
             try:
-                kernel.run_population(population.codes, population.spans, population.offsets,
-                                      self.world.arrays, self.starts, self.rp, self.bearings, self.fx,
-                                      self.seed, self.kind, survival, rotation, reason, raw)
+                if self.memo:
+                    self.memo_table().evaluate(population, self.world.arrays, self.starts, self.rp,
+                                               self.bearings, self.fx, self.seed, self.kind,
+                                               survival, rotation, reason, raw)
+                else:
+                    kernel.run_population(population.codes, population.spans, population.offsets,
+                                          self.world.arrays, self.starts, self.rp, self.bearings, self.fx,
+                                          self.seed, self.kind, survival, rotation, reason, raw)
             finally:
                 numba.set_num_threads(old)
         return CaseResults(survival, rotation, reason, raw, self.robot.time_limit_s, self.robot.turn_rate_rps)

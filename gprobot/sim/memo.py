@@ -1,0 +1,385 @@
+"""Behavioural memoization of the batched evaluation: simulate each distinct state once.
+
+Why it is exact.  Within one fitness case, the simulator's state after k control
+periods (pose, readings, latency queue, slewed velocities, rotation sum, cycle-detection
+bookkeeping) is a pure function of the start pose and the *commands* issued so far: the
+program enters only through its command at each period, and every random effect is keyed
+by (seed, case, step, sonar), never by program, generation or time.  A program's command
+is in turn a function of what the interpreter sees (the readings and the command in
+force).  So two programs that have issued the same commands so far are in the same state,
+and :func:`gprobot.interpreter.execute` run on the stored readings gives each its next
+command exactly as the full simulation would.  This holds for every effect of
+``effects.py`` (none is keyed by anything else); ring timing, latency and acceleration
+limits carry state between periods, which the table stores beside each node (``aux``).
+
+The table (one per fitness case, kept across generations): a trie of command histories
+as flat arrays.  Node m is the state at the top of one period of ``kernel.run_case``
+(after its cycle-skip check): its step ``kstep``, rotation sum ``rot``, true ``pose``,
+``status`` (-1 alive, else ``kernel.REASON_*``: the case ended here), the readings the
+interpreter needs (``red``: 9 numbers that give the same terminal values as the 24, see
+:func:`compress`), the command in force (``flags`` & 3) and whether cycle skipping has
+already jumped (``flags`` & 4), and ``child[m, c]`` the node after command c (0: +w,
+1: 0, 2: -w; -1 = nobody went there yet).  An individual walks from the root with THE
+interpreter and simulates (``kernel`` pieces) only from the first state nobody reached.
+
+Cycle skipping (``kernel.run_case``) is a function of the history too: Brent's saved
+state sits at steps 0, 1, 3, 7, ... of the same history, and a detected cycle is a cycle
+of states, so of every program that reaches them.  The walker replays Brent's
+bookkeeping from the stored poses; a node created by a jump carries the jumped step.
+
+Memory: the Python edge grows the arrays by doubling up to a node budget and, when a
+case's table is full, empties it (a miss only re-simulates, results never change).
+"""
+from __future__ import annotations
+
+import numba
+import numpy as np
+from numba import prange
+
+from .. import interpreter
+from . import kernel
+from .fitness import case_raw_fitness
+
+ALIVE = -1
+FULL = -2          # memo_case: the table ran out of room
+N_RED = 9          # what the interpreter needs of the 24 readings (see compress)
+POST_JUMP = 4      # flags bit: cycle skipping has jumped in this history
+
+
+@numba.njit(cache=True, nogil=True)
+def compress(s, out):
+    """The 9 numbers of 24 readings that fix every terminal value of the interpreter:
+    the minimum of each 4-sonar group except the front-middle one (FL, FR, BL, BM, BR)
+    and sonars 11..14 themselves (FM, TL, RHALT, TR; SS is the minimum of all)."""
+    out[0] = min(min(s[6], s[7]), min(s[8], s[9]))
+    out[1] = min(min(s[14], s[15]), min(s[16], s[17]))
+    out[2] = min(min(s[2], s[3]), min(s[4], s[5]))
+    out[3] = min(min(s[22], s[23]), min(s[0], s[1]))
+    out[4] = min(min(s[18], s[19]), min(s[20], s[21]))
+    out[5] = s[10]
+    out[6] = s[11]
+    out[7] = s[12]
+    out[8] = s[13]
+
+
+@numba.njit(cache=True, nogil=True)
+def expand(r, s):
+    """24 readings with the same terminal values as the ones :func:`compress` saw."""
+    for j in range(4):
+        s[6 + j] = r[0]
+        s[14 + j] = r[1]
+        s[2 + j] = r[2]
+        s[18 + j] = r[4]
+    s[22] = r[3]
+    s[23] = r[3]
+    s[0] = r[3]
+    s[1] = r[3]
+    s[10] = r[5]
+    s[11] = r[6]
+    s[12] = r[7]
+    s[13] = r[8]
+
+
+@numba.njit(cache=True, nogil=True)
+def _cmd_index(turn):
+    if turn > 0.0:
+        return 0
+    if turn < 0.0:
+        return 2
+    return 1
+
+
+@numba.njit(cache=True, nogil=True)
+def _cmd_value(c, turn_rate):
+    if c == 0:
+        return turn_rate
+    if c == 2:
+        return -turn_rate
+    return 0.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _alloc(child, nn, cap):
+    m = nn[0]
+    if m >= cap:
+        return -1
+    nn[0] = m + 1
+    child[m, 0] = -1
+    child[m, 1] = -1
+    child[m, 2] = -1
+    return m
+
+
+@numba.njit(cache=True, nogil=True)
+def _finish_node(m, world, pose, k, rot, c, post, rays, rp, fx, seed, case_key, readings, scratch,
+                 act, queue, has_aux, n_steps, kstep, rotn, posen, status, flags, red, aux, rbuf):
+    """Fill node m for the state (pose, k, rot, command in force c): the guards, the readings."""
+    posen[m, 0] = pose[0]
+    posen[m, 1] = pose[1]
+    posen[m, 2] = pose[2]
+    kstep[m] = k
+    rotn[m] = rot
+    flags[m] = c | (POST_JUMP if post else 0)
+    if k >= n_steps:
+        status[m] = kernel.REASON_TIME
+        return
+    if kernel.in_contact(world, pose[0], pose[1], rp[kernel.RP_RADIUS]):
+        status[m] = kernel.REASON_BUMP
+        return
+    kernel.sense(world, pose[0], pose[1], pose[2], rays, rp, fx, seed, case_key, k, readings, scratch)
+    if has_aux:
+        aux[m, 0] = act[0]
+        aux[m, 1] = act[1]
+        q = queue.shape[0]
+        for j in range(q):
+            aux[m, 2 + 2 * j] = queue[j, 0]
+            aux[m, 3 + 2 * j] = queue[j, 1]
+        for j in range(readings.shape[0]):
+            aux[m, 2 + 2 * q + j] = readings[j]
+    if readings.min() < rp[kernel.RP_ABORT]:
+        status[m] = kernel.REASON_SONAR
+        return
+    status[m] = ALIVE
+    compress(readings, rbuf)
+    for j in range(N_RED):
+        red[m, j] = rbuf[j]
+
+
+@numba.njit(cache=True, nogil=True)
+def memo_case(codes, spans, offsets, lo, world, pose0, rp, bearings, fx, seed, case_key, kind,
+              child, kstep, rotn, posen, status, flags, red, aux, nn,
+              survival, rotation, reason, raw, counts):
+    """Evaluate programs ``lo..n-1`` in one fitness case through its memo table.
+
+    Fills ``survival[i]`` etc.; ``counts`` += (periods walked in the table, periods
+    simulated).  Returns the first program not done: n when all are, else the one that
+    found the table full (its partial nodes are valid; the caller makes room and calls
+    again from there).
+    """
+    n = offsets.shape[0] - 1
+    cap = child.shape[0]
+    dt = rp[kernel.RP_DT]
+    n_steps = int(rp[kernel.RP_STEPS])
+    turn_rate = rp[kernel.RP_TURN_RATE]
+    speed = rp[kernel.RP_SPEED]
+    t_limit = rp[kernel.RP_T_LIMIT]
+    memoryless = kernel.memoryless(fx)
+    has_aux = aux.shape[1] > 0
+    rays = kernel.ray_table(bearings, rp, fx)
+    nb = bearings.shape[0]
+    readings = np.empty(nb)
+    scratch = np.empty(nb)
+    sonar = np.empty(nb)
+    rbuf = np.empty(N_RED)
+    q = kernel.latency_steps(fx, dt) + 1
+    queue = np.zeros((q, 2))
+    act = np.zeros(2)
+    pose = np.empty(3)
+    ref = np.empty(4)
+    maxsize = 1
+    for i in range(lo, n):
+        maxsize = max(maxsize, offsets[i + 1] - offsets[i])
+    frames = np.empty(maxsize + 1, dtype=np.int64)
+    saved = np.empty(maxsize + 1)
+    if nn[0] == 0:                               # the root: the start of the case
+        m = _alloc(child, nn, cap)
+        if m < 0:
+            return lo
+        queue[:, :] = 0.0
+        act[0] = 0.0
+        act[1] = kernel.initial_velocity(rp, fx)
+        pose[:] = pose0
+        _finish_node(m, world, pose, 0, 0.0, 1, False, rays, rp, fx, seed, case_key, readings, scratch,
+                     act, queue, has_aux, n_steps, kstep, rotn, posen, status, flags, red, aux, rbuf)
+        counts[1] += 1
+    for i in range(lo, n):
+        start = offsets[i]
+        node = 0
+        skip = memoryless
+        ref[0] = posen[0, 0]
+        ref[1] = posen[0, 1]
+        ref[2] = posen[0, 2]
+        ref[3] = 0.0
+        ref_k = 0
+        ref_rot = 0.0
+        power = 1
+        full = False
+        while status[node] == ALIVE:
+            expand(red[node], sonar)
+            turn, _ = interpreter.execute(codes, spans, start, sonar, _cmd_value(flags[node] & 3, turn_rate),
+                                          turn_rate, frames, saved)
+            c = _cmd_index(turn)
+            nxt = child[node, c]
+            counts[0] += 1
+            if nxt >= 0:
+                node = nxt
+                if skip:                         # replay Brent's bookkeeping of run_case
+                    if flags[nxt] & POST_JUMP:
+                        skip = False
+                    elif kstep[nxt] - ref_k == power:
+                        ref[0] = posen[nxt, 0]
+                        ref[1] = posen[nxt, 1]
+                        ref[2] = posen[nxt, 2]
+                        ref[3] = _cmd_value(c, turn_rate)
+                        ref_k = kstep[nxt]
+                        ref_rot = rotn[nxt]
+                        power *= 2
+                continue
+            # a state nobody reached: simulate from `node` on, adding nodes as we go
+            pose[0] = posen[node, 0]
+            pose[1] = posen[node, 1]
+            pose[2] = posen[node, 2]
+            k = kstep[node]
+            rot = rotn[node]
+            post = (flags[node] & POST_JUMP) != 0
+            if has_aux:
+                act[0] = aux[node, 0]
+                act[1] = aux[node, 1]
+                for j in range(q):
+                    queue[j, 0] = aux[node, 2 + 2 * j]
+                    queue[j, 1] = aux[node, 3 + 2 * j]
+                for j in range(nb):
+                    readings[j] = aux[node, 2 + 2 * q + j]
+            parent = node
+            while True:
+                kernel.actuate(turn, speed, k, rp, fx, queue, act)
+                kernel.move(pose, act[0], act[1], dt)
+                rot += act[0] * dt
+                k += 1
+                if skip and k > ref_k:           # kernel.run_case's cycle skipping, verbatim
+                    if kernel._same_state(pose, turn, ref):
+                        period = k - ref_k
+                        mm = (n_steps - k) // period
+                        rot += mm * (rot - ref_rot)
+                        k += mm * period
+                        skip = False
+                        post = True
+                    elif k - ref_k == power:
+                        ref[:3] = pose
+                        ref[3] = turn
+                        ref_k = k
+                        ref_rot = rot
+                        power *= 2
+                m = _alloc(child, nn, cap)
+                if m < 0:
+                    full = True
+                    break
+                child[parent, c] = m
+                _finish_node(m, world, pose, k, rot, c, post, rays, rp, fx, seed, case_key, readings,
+                             scratch, act, queue, has_aux, n_steps, kstep, rotn, posen, status, flags,
+                             red, aux, rbuf)
+                counts[1] += 1
+                if status[m] != ALIVE:
+                    break
+                compress(readings, rbuf)
+                expand(rbuf, sonar)
+                turn, _ = interpreter.execute(codes, spans, start, sonar, turn, turn_rate, frames, saved)
+                c = _cmd_index(turn)
+                parent = m
+            node = m
+            break
+        if full:
+            return i
+        s = kstep[node] * dt
+        survival[i] = s
+        rotation[i] = rotn[node]
+        reason[i] = status[node]
+        raw[i] = case_raw_fitness(s, rotn[node], kind, t_limit, turn_rate)
+    return n
+
+
+@numba.njit(cache=True, parallel=True)
+def memo_population(codes, spans, offsets, lo, world, starts, rp, bearings, fx, seed, kind,
+                    child, kstep, rotn, posen, status, flags, red, aux, nn,
+                    survival, rotation, reason, raw, counts, done):
+    """Every case in parallel (each thread owns its case's table); ``done[c]`` as memo_case returns."""
+    for c in prange(starts.shape[0]):
+        if lo[c] < offsets.shape[0] - 1:
+            done[c] = memo_case(codes, spans, offsets, lo[c], world, starts[c], rp, bearings, fx, seed, c,
+                                kind, child[c], kstep[c], rotn[c], posen[c], status[c], flags[c], red[c],
+                                aux[c], nn[c], survival[:, c], rotation[:, c], reason[:, c], raw[:, c],
+                                counts[c])
+        else:
+            done[c] = lo[c]
+
+
+def aux_width(fx: np.ndarray, rp: np.ndarray, n_sonars: int) -> int:
+    """Per-node state beyond the pose: none when the pipeline is memoryless, else the
+    slewed velocities, the latency queue and the 24 readings (ring timing keeps them)."""
+    if kernel.memoryless(fx):
+        return 0
+    q = kernel.latency_steps(fx, rp[kernel.RP_DT]) + 1
+    return 2 + 2 * q + n_sonars
+
+
+class MemoTable:
+    """The node tables of all fitness cases (numpy arrays, grown and emptied here).
+
+    ``max_nodes`` bounds the nodes per case; a full table is emptied (eviction never
+    changes a result: a later visit re-simulates).
+    """
+
+    INITIAL = 1 << 14
+
+    def __init__(self, n_cases: int, aux: int, max_nodes: int):
+        self.n_cases = n_cases
+        self.aux_width = aux
+        self.max_nodes = max(2, int(max_nodes))
+        self.nn = np.zeros((n_cases, 1), dtype=np.int64)
+        self.counts = np.zeros((n_cases, 2), dtype=np.int64)   # walked, simulated (cumulative)
+        self.evictions = 0
+        self._alloc(min(self.INITIAL, self.max_nodes))
+
+    def _alloc(self, cap: int, keep: int = 0) -> None:
+        c = self.n_cases
+        new = dict(child=np.empty((c, cap, 3), np.int32), kstep=np.empty((c, cap), np.int32),
+                   rotn=np.empty((c, cap)), posen=np.empty((c, cap, 3)), status=np.empty((c, cap), np.int8),
+                   flags=np.empty((c, cap), np.int8), red=np.empty((c, cap, N_RED)),
+                   aux=np.empty((c, cap, self.aux_width)))
+        if keep:
+            for name, arr in new.items():
+                arr[:, :keep] = getattr(self, name)[:, :keep]
+        self.__dict__.update(new)
+        self.cap = cap
+
+    @property
+    def nodes(self) -> int:
+        return int(self.nn.sum())
+
+    @property
+    def nbytes(self) -> int:
+        return sum(getattr(self, k).nbytes for k in ("child", "kstep", "rotn", "posen", "status", "flags",
+                                                      "red", "aux"))
+
+    @staticmethod
+    def bytes_per_node(aux: int) -> int:
+        return 3 * 4 + 4 + 8 + 3 * 8 + 1 + 1 + N_RED * 8 + aux * 8
+
+    def make_room(self, full_cases) -> None:
+        """Double the tables, or at the node budget empty the full cases' tables."""
+        if self.cap < self.max_nodes:
+            self._alloc(min(2 * self.cap, self.max_nodes), keep=int(self.nn.max()))
+        else:
+            for c in full_cases:
+                self.nn[c, 0] = 0
+                self.evictions += 1
+
+    def evaluate(self, population, world_arrays, starts, rp, bearings, fx, seed, kind,
+                 survival, rotation, reason, raw) -> None:
+        """Fill the (n, C) outputs for ``population``, growing or emptying tables as needed."""
+        n = len(population)
+        lo = np.zeros(self.n_cases, dtype=np.int64)
+        done = np.zeros(self.n_cases, dtype=np.int64)
+        while True:
+            before = self.nn[:, 0].copy()
+            memo_population(population.codes, population.spans, population.offsets, lo, world_arrays, starts,
+                            rp, bearings, fx, seed, kind, self.child, self.kstep, self.rotn, self.posen,
+                            self.status, self.flags, self.red, self.aux, self.nn, survival, rotation, reason,
+                            raw, self.counts, done)
+            full = [c for c in range(self.n_cases) if done[c] < n]
+            if not full:
+                return
+            if any(done[c] == lo[c] and before[c] <= 1 and self.cap >= self.max_nodes for c in full):
+                raise RuntimeError("the memo node budget cannot hold one fitness case")
+            lo[:] = done
+            self.make_room(full)
