@@ -3,8 +3,8 @@
 Every number that the simulator, the robot bridge, the GP engine and the gap
 diagnosis must agree on lives here, with its source.  "paper" is Ebner & Zell,
 *Evolving a behavior-based control architecture - from simulations to the real
-world* (``shared/seeds/004``); "spec" is ``shared/spec/b21.md``; "Koza" is
-Koza 1992 (*Genetic Programming*), where the paper is silent.
+world*; "conventions" is ``docs/conventions.md``; "Koza" is Koza 1992
+(*Genetic Programming*), where the paper is silent; "choice" is ours.
 
 Configuration is frozen dataclasses: override with ``dataclasses.replace``.
 Unknown keys given to :func:`from_dict` are an error, not silently ignored.
@@ -22,22 +22,22 @@ DEG = math.pi / 180.0
 
 
 def sonar_bearings_rad() -> np.ndarray:
-    """Bearings of the 24 sonars, 0-based index i = k - 1 (spec: 172.5 deg - 15 deg * i)."""
+    """Bearings of the 24 sonars, 0-based index i = k - 1 (conventions: 172.5 deg - 15 deg * i)."""
     return np.array([(172.5 - 15.0 * i) * DEG for i in range(24)], dtype=np.float64)
 
 
 @dataclass(frozen=True)
 class RobotConfig:
-    """The RWI B21 as the paper and the spec describe it (SI units)."""
+    """The RWI B21 as the paper and the conventions describe it (SI units)."""
 
     radius_m: float = 0.267            # paper Fig. 1
     speed_mps: float = 0.1             # paper 3.1: constant forward speed
     turn_rate_rps: float = 40.0 * DEG  # paper 3.1: rotation in {+40, 0, -40} deg/s
-    control_period_s: float = 0.1      # spec (choice): 10 Hz, as the public B21 drivers
+    control_period_s: float = 0.1      # choice: 10 Hz, as the public B21 drivers
     time_limit_s: float = 300.0        # paper 3.3: 5 minutes per fitness case
     abort_range_m: float = 0.40        # paper 3.3: any sonar < 40 cm aborts the case
-    sonar_origin: str = "centre"       # spec: readings measured from the robot's centre
-    sonar_max_m: float = 5.0           # spec (choice): from the transducer (30 ms echo window)
+    sonar_origin: str = "centre"       # conventions: readings measured from the robot's centre
+    sonar_max_m: float = 5.0           # choice: from the transducer (30 ms echo window)
 
     def __post_init__(self) -> None:
         for name in ("radius_m", "speed_mps", "turn_rate_rps", "control_period_s",
@@ -66,7 +66,7 @@ class RobotConfig:
 
 @dataclass(frozen=True)
 class SonarConfig:
-    """The nominal sonar beam: nearest hit of a fan of rays over the cone (spec)."""
+    """The nominal sonar beam: nearest hit of a fan of rays over the cone (conventions)."""
 
     half_angle_rad: float = 15.0 * DEG  # Polaroid 6500 main lobe, +-15 deg
     rays: int = 5                       # rays per sonar over the cone; 1 = axis only
@@ -83,7 +83,14 @@ class SonarConfig:
         return np.linspace(-self.half_angle_rad, self.half_angle_rad, self.rays)
 
 
-FITNESS_FUNCTIONS = ("sqrt", "cubed")
+FITNESS_FUNCTIONS = ("sqrt", "cubed")   # raw fitness per case (gprobot/fitness.py); sqrt is the default
+
+#: the constant terminals of the primitive set (paper 3.1)
+EDGING_DISTANCE_M = 0.50                # EDG: the desired distance to a wall
+MIN_SAFE_DISTANCE_M = 0.70              # MSD: the minimum safe distance
+
+#: the environment the commands use when none is given (``envs/corridor.json``)
+DEFAULT_ENV = "corridor"
 
 
 @dataclass(frozen=True)

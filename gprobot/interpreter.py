@@ -7,7 +7,7 @@ it runs.  It is compiled with numba and not recursive: it walks the prefix
 array with an explicit frame stack and skips the branch of ``IFLTE`` that is
 not taken with the subtree spans (``tree.spans``).
 
-Semantics (paper 3.1, 3.2; spec "Terminals", "Functions"):
+Semantics (paper 3.1, 3.2; ``docs/conventions.md``, "Terminals", "Functions"):
 
 * sensor terminals return the minimum of their four sonars, ``SS`` of all 24;
   ``EDG`` = 0.50 m, ``MSD`` = 0.70 m;
@@ -26,36 +26,39 @@ import numba
 import numpy as np
 
 from . import tree
-from .config import RobotConfig
+from .config import EDGING_DISTANCE_M, MIN_SAFE_DISTANCE_M, RobotConfig
 
-EDG_M = 0.50   # paper 3.1: desired edging distance
-MSD_M = 0.70   # paper 3.1: minimum safe distance
+EDG_M = EDGING_DISTANCE_M      # the value of the terminal EDG
+MSD_M = MIN_SAFE_DISTANCE_M    # the value of the terminal MSD
 
 _IFLTE, _PROGN2 = tree.IFLTE, tree.PROGN2
 _FIRST_TERMINAL = tree.FL
+_FL, _FM, _FR, _BL, _BM, _BR, _SS, _EDG, _MSD = (tree.FL, tree.FM, tree.FR, tree.BL, tree.BM, tree.BR,
+                                                 tree.SS, tree.EDG, tree.MSD)
 _TL, _RHALT, _TR = tree.TL, tree.RHALT, tree.TR
+_N_OPCODES = tree.N_OPCODES
 
 
 @numba.njit(cache=True, nogil=True)
 def terminal_values(sonar, out):
     """Fill ``out[op]`` with the value of every terminal opcode for these 24 readings."""
     s = sonar
-    out[2] = min(min(s[6], s[7]), min(s[8], s[9]))        # FL: sonars 7..10
-    out[3] = min(min(s[10], s[11]), min(s[12], s[13]))    # FM: sonars 11..14
-    out[4] = min(min(s[14], s[15]), min(s[16], s[17]))    # FR: sonars 15..18
-    out[5] = min(min(s[2], s[3]), min(s[4], s[5]))        # BL: sonars 3..6
-    out[6] = min(min(s[22], s[23]), min(s[0], s[1]))      # BM: sonars 23, 24, 1, 2
-    out[7] = min(min(s[18], s[19]), min(s[20], s[21]))    # BR: sonars 19..22
+    out[_FL] = min(min(s[6], s[7]), min(s[8], s[9]))        # sonars 7..10
+    out[_FM] = min(min(s[10], s[11]), min(s[12], s[13]))    # sonars 11..14
+    out[_FR] = min(min(s[14], s[15]), min(s[16], s[17]))    # sonars 15..18
+    out[_BL] = min(min(s[2], s[3]), min(s[4], s[5]))        # sonars 3..6
+    out[_BM] = min(min(s[22], s[23]), min(s[0], s[1]))      # sonars 23, 24, 1, 2
+    out[_BR] = min(min(s[18], s[19]), min(s[20], s[21]))    # sonars 19..22
     m = s[0]
     for i in range(1, 24):
         if s[i] < m:
             m = s[i]
-    out[8] = m                                            # SS: all 24
-    out[9] = EDG_M
-    out[10] = MSD_M
-    out[11] = 0.5 * (s[10] + s[11])                       # TL returns mean of 11, 12
-    out[12] = 0.5 * (s[11] + s[12])                       # RHALT: 12, 13
-    out[13] = 0.5 * (s[12] + s[13])                       # TR: 13, 14
+    out[_SS] = m                                            # all 24
+    out[_EDG] = EDG_M
+    out[_MSD] = MSD_M
+    out[_TL] = 0.5 * (s[10] + s[11])                        # mean of sonars 11, 12
+    out[_RHALT] = 0.5 * (s[11] + s[12])                     # 12, 13
+    out[_TR] = 0.5 * (s[12] + s[13])                        # 13, 14
 
 
 @numba.njit(cache=True, nogil=True)
@@ -67,7 +70,7 @@ def execute(codes, spans, start, sonar, turn_rps, turn_rate_rps, frames, saved):
     at least ``depth + 1`` long (the program's length always suffices).
     Returns ``(turn_rps, nodes_evaluated)``.
     """
-    vals = np.empty(14)
+    vals = np.empty(_N_OPCODES)
     terminal_values(sonar, vals)
     pc = start
     sp = 0
@@ -161,7 +164,7 @@ class Controller:
         n = len(self.program.codes) + 1
         self._frames = np.zeros(n, dtype=np.int64)
         self._saved = np.zeros(n, dtype=np.float64)
-        self.turn_rps = 0.0        # spec: the command at the start of a case is 0
+        self.turn_rps = 0.0        # conventions: the command at the start of a case is 0
 
     def reset(self) -> None:
         self.turn_rps = 0.0

@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 
 from gprobot import evolve, tree
 from gprobot.interpreter import EDG_M, MSD_M, Controller, Program, execute
+import strategies
 from reference_interpreter import GROUPS, Reference
 
 W = 0.6981317007977318          # 40 deg/s in rad/s
@@ -146,16 +147,7 @@ def test_program_inside_a_population_runs_as_alone():
 
 
 # --- the compiled interpreter against the reference -------------------------------
-_terminals = st.sampled_from(tree.TERMINALS).map(lambda op: [op])
-
-
-def _extend(children):
-    return st.one_of(
-        st.tuples(children, children, children, children).map(lambda t: [tree.IFLTE] + t[0] + t[1] + t[2] + t[3]),
-        st.tuples(children, children).map(lambda t: [tree.PROGN2] + t[0] + t[1]))
-
-
-programs = st.recursive(_terminals, _extend, max_leaves=120).map(lambda p: np.array(p, dtype=np.uint8))
+programs = strategies.programs(max_leaves=120)
 # readings with many ties (to exercise a <= b at equality) and arbitrary ones
 readings = st.lists(st.one_of(st.sampled_from([0.5, 0.7, 1.0, 1.5, 2.0]), st.floats(0.0, 5.267)),
                     min_size=24, max_size=24)

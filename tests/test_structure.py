@@ -35,8 +35,9 @@ def _imports(path: Path) -> set[str]:
                 target = ".".join(base + ([node.module] if node.module else []))
             else:
                 target = node.module or ""
-            out.add(target)
-            out.update(f"{target}.{a.name}" for a in node.names)
+            for a in node.names:            # a submodule by name, else a name from the module itself
+                sub = f"{target}.{a.name}"
+                out.add(sub if sub in MODULES else target)
     return {m for m in out if m in MODULES and m != name}
 
 

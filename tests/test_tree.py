@@ -6,21 +6,12 @@ import re
 import numpy as np
 import pytest
 from hypothesis import given, settings
-from hypothesis import strategies as st
 
 from gprobot import tree
 from gprobot.tree import ProgramSyntaxError
+import strategies
 
-_terminals = st.sampled_from(tree.TERMINALS).map(lambda op: [op])
-
-
-def _extend(children):
-    return st.one_of(
-        st.tuples(children, children, children, children).map(lambda t: [tree.IFLTE] + t[0] + t[1] + t[2] + t[3]),
-        st.tuples(children, children).map(lambda t: [tree.PROGN2] + t[0] + t[1]))
-
-
-programs = st.recursive(_terminals, _extend, max_leaves=80).map(lambda p: np.array(p, dtype=np.uint8))
+programs = strategies.programs(max_leaves=80)
 
 
 @settings(max_examples=300, deadline=None)

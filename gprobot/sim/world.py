@@ -32,7 +32,7 @@ FORMAT = "gprobot-env"
 VERSION = 1
 
 # Start poses need this much room to the nearest wall: the robot's radius plus the paper's
-# 0.40 m abort distance (sonar readings are measured from the centre, spec b21.md), so no case
+# 0.40 m abort distance (sonar readings are measured from the centre, docs/conventions.md), so no case
 # ends at t = 0.  0.267 + 0.40 = 0.667 m.
 START_CLEARANCE_M = RobotConfig().radius_m + RobotConfig().abort_range_m
 
@@ -54,7 +54,7 @@ MAX_SIDES = 256
 CELL_CANDIDATES_M = (0.25, 0.35, 0.5, 0.75, 1.0, 1.5)
 CELL_STEP_COST = 3.0
 TUNE_ORIGINS = 200
-TUNE_MAX_T_M = 5.267        # the sonar's reach from the centre (spec b21.md)
+TUNE_MAX_T_M = RobotConfig().sonar_limit_m   # the sonar's reach from the centre, 5.267 m
 # A segment is binned into every cell whose box, grown by this margin, it touches, so that a
 # wall lying on a cell boundary (or crossing a corner) is found from both sides whatever the
 # rounding in the DDA (which is ~1e-14 m).
@@ -322,8 +322,7 @@ def _segments(free: Polygon) -> np.ndarray:
 
 # ------------------------------------------------------------------ the grid
 
-def tune_origins(segments: np.ndarray, bounds: tuple, free: Polygon | None = None,
-                 n: int = TUNE_ORIGINS) -> np.ndarray:
+def tune_origins(bounds: tuple, free: Polygon | None = None, n: int = TUNE_ORIGINS) -> np.ndarray:
     """About n points on a lattice over the free space (or the bounds): the tuning sample."""
     x0, y0, x1, y1 = bounds
     area = free.area if free is not None else (x1 - x0) * (y1 - y0)
@@ -379,7 +378,7 @@ def make_arrays(segments: np.ndarray, bounds: tuple | None = None,
     bounds = (min(bounds[0], sx.min()), min(bounds[1], sy.min()),
               max(bounds[2], sx.max()), max(bounds[3], sy.max()))
     if cell_m is None:
-        cell_m, _ = choose_cell_m(segs, bounds, tune_origins(segs, bounds, free))
+        cell_m, _ = choose_cell_m(segs, bounds, tune_origins(bounds, free))
     return _grid_arrays(segs, bounds, float(cell_m))
 
 
