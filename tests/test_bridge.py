@@ -378,12 +378,15 @@ def test_evolving_on_the_robot_repeats_no_finished_evaluation(tmp_path):
 
 
 def test_small_fault_campaign(tmp_path):
-    doc = run_campaign(12, 3, tmp_path, kinds=("near_obstacle", "bump", "stall_sonar", "stall_all", "corrupt",
-                                               "freeze_sonar", "disconnect", "controller_raise"))
-    assert doc["faults"] == 12
+    """Lockstep: every kind of fault, every clock unit; all stopped within one control period."""
+    from gprobot.b21.campaign import KINDS
+    doc = run_campaign(len(KINDS) + 6, 3, tmp_path, bad_clock_share=0.2)
+    assert doc["faults"] == len(KINDS) + 6
     assert doc["unsafe_outcomes"] == 0 and doc["logs_intact"]
-    assert all(v["missed"] == 0 for v in doc["per_kind"].values())
-    assert doc["aborts"] == 12
+    assert all(v["missed"] == 0 and v["within_target"] for v in doc["per_kind"].values()), doc["per_kind"]
+    assert doc["aborts"] == doc["faults"] and doc["spurious_aborts_before_injection"] == 0
+    assert doc["bad_clocks_refused"] == doc["bad_clock_sessions"] >= 1
+    assert all(u["measured_right"] == u["sessions"] for u in doc["clock_units"].values())
 
 
 @pytest.mark.realtime

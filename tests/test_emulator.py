@@ -1,4 +1,5 @@
-"""The B21r emulator as a strict rFLEX backend, spoken to directly over a pty and TCP."""
+"""The B21r emulator as a strict rFLEX backend, spoken to directly: in lockstep on a virtual clock
+(each read advances it 10 ms: deterministic, no wall clock), and over a pty and TCP (``realtime``)."""
 from __future__ import annotations
 
 import math
@@ -11,6 +12,7 @@ import pytest
 import serial
 
 from gprobot import config
+from gprobot.b21 import lockstep
 from gprobot.b21 import rflex as r
 from gprobot.b21.emulator import BUMPER_ADDRESSES, Emulator
 from gprobot.b21.faults import Fault, parse_fault
@@ -19,44 +21,81 @@ from gprobot.errors import UsageError
 ROBOT = config.RobotConfig()
 
 
-@pytest.fixture(params=["pty", "tcp"])
+class StepPort:
+    """The host end of a lockstep channel, as a serial port whose every read advances the clock 10 ms."""
+
+    def __init__(self, url, clock):
+        self.host, self.clock = lockstep.open_host(url), clock
+
+    def read(self, n=1):
+        self.clock.sleep(0.01)
+        return self.host.read(max(n, self.host.in_waiting))
+
+    def write(self, data):
+        return self.host.write(data)
+
+    def close(self):
+        self.host.close()
+
+
+def open_port(emu, url):
+    if emu.transport == "lockstep":
+        return StepPort(url, emu.clock)
+    return serial.serial_for_url(url, baudrate=115200, timeout=0.05)
+
+
+@pytest.fixture(params=["lockstep", pytest.param("pty", marks=pytest.mark.realtime),
+                        pytest.param("tcp", marks=pytest.mark.realtime)])
 def emu_port(request):
     emu = Emulator("corridor", transport=request.param)
     url = emu.start()
-    port = serial.serial_for_url(url, baudrate=115200, timeout=0.05)
+    port = open_port(emu, url)
     yield emu, port
     port.close()
     emu.stop()
 
 
-DEADLINE_S = 20.0        # generous: conditions are waited for, never assumed after a fixed sleep
+DEADLINE_S = 20.0        # real time: generous; conditions are waited for, never assumed after a sleep
+VIRTUAL_DEADLINE_S = 5.0  # lockstep: robot seconds
+
+
+def now(port):
+    return port.clock.now() if isinstance(port, StepPort) else time.monotonic()
+
+
+def deadline(port):
+    return VIRTUAL_DEADLINE_S if isinstance(port, StepPort) else DEADLINE_S
+
+
+def pause(port, s):
+    port.clock.sleep(s) if isinstance(port, StepPort) else time.sleep(s)
 
 
 def read_packets(port, seconds):
     fr = r.Framer()
     out = []
-    t_end = time.monotonic() + seconds
-    while time.monotonic() < t_end:
+    t_end = now(port) + seconds
+    while now(port) < t_end:
         out += fr.feed(port.read(4096))
     return out, fr
 
 
-def read_until(port, done, fr=None, timeout=DEADLINE_S):
-    """Read packets until ``done(packets, framer)`` holds; fails the test after ``timeout``."""
+def read_until(port, done, fr=None):
+    """Read packets until ``done(packets, framer)`` holds; fails the test after the deadline."""
     fr = fr or r.Framer()
     out = []
-    t_end = time.monotonic() + timeout
+    t_end = now(port) + deadline(port)
     while not done(out, fr):
-        assert time.monotonic() < t_end, f"condition not met within {timeout} s ({len(out)} packets)"
+        assert now(port) < t_end, f"condition not met within {deadline(port)} s ({len(out)} packets)"
         out += fr.feed(port.read(4096))
     return out, fr
 
 
-def wait_until(cond, timeout=DEADLINE_S, what="condition"):
-    t_end = time.monotonic() + timeout
+def wait_until(cond, port, what="condition"):
+    t_end = now(port) + deadline(port)
     while not cond():
-        assert time.monotonic() < t_end, f"{what} not met within {timeout} s"
-        time.sleep(0.01)
+        assert now(port) < t_end, f"{what} not met within {deadline(port)} s"
+        pause(port, 0.01)
 
 
 def sync(port, fr=None):
@@ -98,45 +137,45 @@ def test_braked_base_does_not_move_and_motion_is_audited(emu_port):
     read_until(port, lambda pk, f: all_streams([r.parse(p) for p in pk]))
     p0 = emu.sim.pose
     port.write(r.velocity(0.1, 0.0))
-    wait_until(lambda: emu.unsafe, what="the audit of motion while braked")
+    wait_until(lambda: emu.unsafe, port, what="the audit of motion while braked")
     sync(port)
     read_until(port, lambda pk, f: sum(p.port == r.MOT_PORT for p in pk) >= 8)   # >= 0.3 s emulated
     np.testing.assert_allclose(emu.sim.pose, p0)
     assert "braked" in emu.unsafe[0][1]
     port.write(r.brake_release())
-    wait_until(lambda: not emu.braked, what="brake release")
+    wait_until(lambda: not emu.braked, port, what="brake release")
     n0 = len(emu.motion_rx)
-    t_end = time.monotonic() + DEADLINE_S
+    t_end = now(port) + deadline(port)
     while float(np.hypot(*(emu.sim.pose[:2] - p0[:2]))) <= 0.02:   # 0.1 m/s, a command each 0.1 s
-        assert time.monotonic() < t_end, "the released base did not move"
+        assert now(port) < t_end, "the released base did not move"
         port.write(r.velocity(0.1, 0.0))
-        time.sleep(0.1)
+        pause(port, 0.1)
     port.write(r.stop())
-    wait_until(lambda: emu.stops and emu.stops[-1] > emu.motion_rx[n0][0], what="the stop")
+    wait_until(lambda: emu.stops and emu.stops[-1] > emu.motion_rx[n0][0], port, what="the stop")
     moved = float(np.hypot(*(emu.sim.pose[:2] - p0[:2])))
     # no faster than commanded: at most 0.1 m/s x (emulated time from the first command to the stop + 1 step)
     assert 0.02 < moved <= 0.1 * (emu.stops[-1] - emu.motion_rx[n0][0] + ROBOT.control_period_s) + 1e-3
 
 
 def test_firmware_failsafe_stops_a_silent_host():
-    emu = Emulator("corridor", failsafe_s=0.2)
-    url = emu.start()
+    emu = Emulator("corridor", failsafe_s=0.2, transport="lockstep")
+    port = open_port(emu, emu.start())
     try:
-        with serial.serial_for_url(url, baudrate=115200, timeout=0.05) as port:
-            port.write(r.brake_release() + r.velocity(0.1, 0.5))
-            wait_until(lambda: emu.motion_rx, what="the motion command's arrival")
-            t_cmd = emu.motion_rx[-1][0]
-            wait_until(lambda: emu.failsafe_stops == 1, what="the failsafe")
-            assert emu.cmd == [0.0, 0.0] and emu.clock.now() - t_cmd > 0.2
+        port.write(r.brake_release() + r.velocity(0.1, 0.5))
+        t_cmd = emu.motion_rx[-1][0]                  # lockstep: received at once
+        wait_until(lambda: emu.failsafe_stops == 1, port, what="the failsafe")
+        assert emu.cmd == [0.0, 0.0] and 0.2 < emu.clock.now() - t_cmd <= 0.2 + 2 * ROBOT.control_period_s
     finally:
+        port.close()
         emu.stop()
 
 
 def test_bare_escape_and_out_of_range_commands_are_refused():
-    emu = Emulator("corridor")
+    emu = Emulator("corridor", transport="lockstep")
     url = emu.start()
     try:
-        with serial.serial_for_url(url, baudrate=115200, timeout=0.05) as port:
+        port = open_port(emu, url)
+        if True:
             port.write(r.brake_release())
             data = struct.pack(">BIIIB", 1, 0x1B05, 100000, 35000, 1)      # a bare 0x1B in the velocity
             body = bytes((r.MOT_PORT, 0, r.MOT_AXIS_SET_DIR, len(data))) + data
@@ -148,13 +187,14 @@ def test_bare_escape_and_out_of_range_commands_are_refused():
         emu.stop()
 
 
+@pytest.mark.realtime
 def test_tcp_is_exclusive():
     emu = Emulator("corridor", transport="tcp")
     url = emu.start()
     host, port = url[len("socket://"):].split(":")
     try:
         a = socket.create_connection((host, int(port)))
-        wait_until(lambda: emu._sock is not None, what="the first host's acceptance")
+        wait_until(lambda: emu._sock is not None, None, what="the first host's acceptance")
         b = socket.create_connection((host, int(port)))
         b.settimeout(DEADLINE_S)
         assert b.recv(10) == b""                    # the second host is turned away
@@ -198,10 +238,11 @@ def test_faults_change_what_the_host_sees(emu_port):
 
 
 def test_stall_gets_a_ground_truth_detection_time():
-    emu = Emulator("corridor")
+    emu = Emulator("corridor", transport="lockstep")
     url = emu.start()
     try:
-        with serial.serial_for_url(url, baudrate=115200, timeout=0.05) as port:
+        port = open_port(emu, url)
+        if True:
             port.write(r.odometry_request() + r.dio_request() + r.sonar_run(True))
             read_until(port, lambda pk, f: all_streams([r.parse(p) for p in pk]))
             rec = emu.inject(Fault("stall", params={"stream": "odometry"}))
@@ -224,6 +265,7 @@ def test_parse_fault():
             parse_fault(bad)
 
 
+@pytest.mark.realtime
 def test_emulate_command_serves_and_reports(tmp_path):
     import json
     import signal
@@ -254,3 +296,23 @@ def test_emulate_command_serves_and_reports(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+@pytest.mark.parametrize("unit", [1e-6, 1e-5, 1e-4, 1e-3])
+def test_report_timestamps_count_in_the_clock_unit(unit):
+    emu = Emulator("corridor", transport="lockstep", clock_unit_s=unit, clock_start=2 ** 32 - 1000)
+    port = open_port(emu, emu.start())
+    port.write(r.odometry_request())
+    pkts, _ = read_until(port, lambda pk, f: sum(p.port == r.MOT_PORT for p in pk) >= 20)
+    reps = [r.parse(p) for p in pkts if p.port == r.MOT_PORT]
+    ts = [m.timestamp for m in reps if m.axis == 0]
+    steps = [(b - a) % 2 ** 32 for a, b in zip(ts, ts[1:])]     # it wraps: 1000 ticks after the start
+    assert all(abs(k - round(0.1 / unit)) <= 1 for k in steps)  # 100 ms apart, in ticks of the unit
+    port.close()
+    emu.stop()
+
+
+def test_emulate_command_refuses_lockstep_and_bad_clock_units():
+    from gprobot import cli
+    assert cli.main(["emulate", "--lockstep"]) == 2
+    assert cli.main(["emulate", "--clock-unit", "fortnight"]) == 2

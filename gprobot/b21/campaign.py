@@ -17,6 +17,15 @@ measures, from the emulator's wire record (the emulator *is* the wire):
   controller died;
 * whether the case's run log is complete and readable.
 
+By default (``transport="lockstep"``) every session runs on a virtual clock
+(:mod:`gprobot.b21.lockstep`): as fast as the machine allows, and the result
+does not depend on the machine or its load.  Each session's base stamps its
+reports in a random one of the plausible clock units (1, 10, 100 us, 1 ms)
+from a random start; ``clock_bad_start`` sessions have a base whose clock does
+not advance, runs backwards or counts in an implausible unit, and must be
+refused at bring-up with nothing moved.  ``host_stall`` starves the whole host
+(the virtual clock's ``stall``) while a sonar dies.
+
 ``run_campaign`` is what ``experiments/fault_campaign.py`` and the tests call.
 """
 from __future__ import annotations
@@ -35,17 +44,26 @@ from .bridge import Bridge
 from .emulator import Emulator
 from .faults import Fault
 from .guards import Clock, GuardThresholds
+from .lockstep import VirtualClock
 
 EVENT_KINDS = ("near_obstacle", "bump", "invisible")
 STALE_KINDS = ("stall_sonar", "stall_odometry", "stall_dio", "stall_all", "drop", "corrupt", "delay",
-               "freeze_sonar", "dead_sonar", "disconnect")
+               "freeze_sonar", "dead_sonar", "disconnect", "clock_freeze", "clock_backwards", "host_stall")
 OTHER_KINDS = ("controller_raise", "controller_overrun", "operator")
 KINDS = EVENT_KINDS + STALE_KINDS + OTHER_KINDS
+REALTIME_KINDS = tuple(k for k in KINDS if k not in ("clock_freeze", "clock_backwards", "host_stall"))
+CLOCK_UNITS = (1e-6, 1e-5, 1e-4, 1e-3)
+#: bases that must be refused at bring-up: (name, clock unit s, clock speed)
+BAD_CLOCKS = (("not_advancing", 1e-6, 0.0), ("backwards", 1e-6, -1.0), ("unit_2us", 2e-6, 1.0),
+              ("unit_10ms", 1e-2, 1.0), ("unit_1ns", 1e-9, 1.0))
 PROGRAM = "(IFLTE FR FL TL TR)"     # the paper's best small individual: it survives, so faults hit a moving robot
 
 
-def target_s(kind: str, th: GuardThresholds, robot: config.RobotConfig) -> float:
-    """Issue 5's latency targets: one control period for sonar/bumper events, 150 ms otherwise."""
+def target_s(kind: str, th: GuardThresholds, robot: config.RobotConfig, lockstep: bool = False) -> float:
+    """Latency targets: issue 11 (lockstep): one control period from the moment the fault is
+    detectable, for every kind; issue 5 (real time): one period for events, 150 ms otherwise."""
+    if lockstep:
+        return robot.control_period_s
     return robot.control_period_s if kind in EVENT_KINDS else 0.150
 
 
@@ -91,6 +109,10 @@ def _emulator_fault(kind: str, rng: np.random.Generator) -> Fault:
         return Fault("bump", duration_s=0.5, params={"address": int(rng.integers(0x40, 0x4E))})
     if kind == "invisible":
         return Fault("invisible", params={"distance_m": float(rng.uniform(0.005, 0.05))})
+    if kind == "clock_backwards":
+        return Fault("clock_backwards", params={"jump_s": float(rng.choice([0.1, 1.0, 100.0]))})
+    if kind == "host_stall":
+        return Fault("dead_sonar", params={"sonar": int(rng.integers(1, 25))})
     return Fault(kind)
 
 
@@ -112,6 +134,9 @@ class FaultOutcome:
 
 
 def _wait_last_frames(emu: Emulator, n_stops: int, disconnected: bool, timeout_s: float = 5.0) -> None:
+    if getattr(emu.clock, "virtual", False):       # lockstep: everything has arrived; two more ticks
+        emu.clock.sleep(2 * emu.robot.control_period_s / 4)
+        return
     """Wait (wall time, bounded) until the case's last frames reached the emulator.
 
     Every case ends with a stop pair (a trip or the end of the case), so the
@@ -131,12 +156,39 @@ def _wait_last_frames(emu: Emulator, n_stops: int, disconnected: bool, timeout_s
         time.sleep(0.005)
 
 
-def _one_session(rng, clock, world, log_dir, transport, th, n_left, case0, kinds, outcomes, spurious):
+def _bad_clock_session(rng, world, th, outcomes, sessions) -> None:
+    """A base whose clock must be refused at bring-up: a UsageError, and nothing but stops sent."""
+    from ..errors import UsageError
+    name, unit, speed = BAD_CLOCKS[int(rng.integers(len(BAD_CLOCKS)))]
+    emu = Emulator(world, clock=VirtualClock(), transport="lockstep", seed=int(rng.integers(2 ** 31)),
+                   thresholds=th, clock_unit_s=unit, clock_speed=speed)
+    url = emu.start()
+    refused, msg = False, ""
+    try:
+        Bridge(url, start_pose=emu.sim.pose, thresholds=th).close()
+    except UsageError as exc:
+        refused, msg = True, str(exc)
+    finally:
+        emu.stop()
+    moved = [m for m in emu.motion_rx if m[2] != 0.0]
+    unsafe = ([] if refused else [f"a base with a {name} clock was not refused"]) + \
+        [f"motion {m[2]:+.3f} on axis {m[1]} from a base with a {name} clock" for m in moved]
+    sessions.append({"clock": name, "refused": refused})
+    outcomes.append(FaultOutcome("clock_bad_start", name, True, 0.0, None, None, None, refused,
+                                 "refused" if refused else "started", unsafe, True, msg, ""))
+
+
+def _one_session(rng, clock, world, log_dir, transport, th, n_left, case0, kinds, outcomes, spurious,
+                 sessions=None):
     robot = config.RobotConfig()
     period = robot.control_period_s
     poses = world.start_poses
+    lockstep = transport == "lockstep"
+    if lockstep:
+        clock = VirtualClock()
+    unit = float(rng.choice(CLOCK_UNITS)) if lockstep else 1e-6
     emu = Emulator(world, start_pose=poses[int(rng.integers(len(poses)))], clock=clock, transport=transport,
-                   seed=int(rng.integers(2 ** 31)), thresholds=th)
+                   seed=int(rng.integers(2 ** 31)), thresholds=th, clock_unit_s=unit)
     url = emu.start()
     case = case0
     try:
@@ -144,6 +196,8 @@ def _one_session(rng, clock, world, log_dir, transport, th, n_left, case0, kinds
     except Exception:
         emu.stop()
         raise
+    if sessions is not None:
+        sessions.append({"clock_unit_s": unit, "measured_unit_s": bridge.clock_fit.unit_s})
     try:
         while n_left > 0:
             kind = str(rng.choice(kinds))
@@ -160,6 +214,13 @@ def _one_session(rng, clock, world, log_dir, transport, th, n_left, case0, kinds
                 state["t_inject"] = clock.now()
                 if kind == "operator":
                     bridge.operator_stop("campaign operator stop")
+                elif kind == "host_stall":               # the host starves; a sonar dies meanwhile
+                    stall = float(rng.uniform(0.02, 0.6))
+                    before = float(rng.uniform(0.0, stall))
+                    clock.stall(before)
+                    state["rec"] = emu.inject(_emulator_fault(kind, rng))
+                    clock.stall(stall - before)
+                    state["t_host_back"] = clock.now()
                 elif not kind.startswith("controller_"):
                     state["rec"] = emu.inject(_emulator_fault(kind, rng))
 
@@ -189,6 +250,9 @@ def _one_session(rng, clock, world, log_dir, transport, th, n_left, case0, kinds
                 t_det = ctrl.t_fault
             else:
                 t_det = rec.t_detectable
+            if kind == "host_stall" and t_det is not None:
+                # nothing can stop the robot while the host does not run: detectable when it is back
+                t_det = max(t_det, state["t_host_back"])
             unsafe = [w for _, w in emu.unsafe[n_unsafe:]]
             if kind == "disconnect":
                 t_stop = r.abort.t_trip if r.abort is not None else None
@@ -215,8 +279,8 @@ def _one_session(rng, clock, world, log_dir, transport, th, n_left, case0, kinds
                                          r.reason, unsafe, log_ok, r.detail, str(path)))
             n_left -= 1
             emu.clear_faults()
-            if kind == "disconnect" or bridge.link.lost:
-                break
+            if kind in ("disconnect", "clock_backwards", "clock_freeze") or bridge.link.lost:
+                break                                 # a fresh base (and clock) for the next fault
             clock.sleep(0.2)
     finally:
         bridge.close()
@@ -224,33 +288,53 @@ def _one_session(rng, clock, world, log_dir, transport, th, n_left, case0, kinds
     return case
 
 
-def run_campaign(n_faults: int, seed: int, log_dir, time_scale: float = 1.0, transport: str = "pty",
-                 kinds=KINDS, thresholds: GuardThresholds = GuardThresholds(), world="corridor",
-                 progress=None) -> dict:
-    """Inject ``n_faults`` faults, one per case; returns the summary (see :func:`summarise`)."""
+def run_campaign(n_faults: int, seed: int, log_dir, time_scale: float = 1.0, transport: str = "lockstep",
+                 kinds=None, thresholds: GuardThresholds = GuardThresholds(), world="corridor",
+                 progress=None, bad_clock_share: float = 0.02) -> dict:
+    """Inject ``n_faults`` faults, one per case; returns the summary (see :func:`summarise`).
+
+    ``transport``: ``lockstep`` (virtual clock, the default), ``pty`` or ``tcp`` (real time).
+    In lockstep a share ``bad_clock_share`` of the faults are ``clock_bad_start`` sessions."""
+    lockstep = transport == "lockstep"
+    if kinds is None:
+        kinds = KINDS if lockstep else REALTIME_KINDS
     from ..sim.world import load_world
     w = load_world(world) if isinstance(world, str) else world
     rng = np.random.default_rng(seed)
     clock = Clock(time_scale)
     outcomes: list[FaultOutcome] = []
     spurious: list = []
+    sessions: list = []
     case = 0
     t0 = time.monotonic()
     Path(log_dir).mkdir(parents=True, exist_ok=True)
+    n_bad = int(round(bad_clock_share * n_faults)) if lockstep else 0
     while len(outcomes) < n_faults:
         before = len(outcomes)
-        case = _one_session(rng, clock, w, log_dir, transport, thresholds, n_faults - len(outcomes), case,
-                            kinds, outcomes, spurious)
+        if n_bad and rng.random() < bad_clock_share:
+            _bad_clock_session(rng, w, thresholds, outcomes, sessions)
+        else:
+            case = _one_session(rng, clock, w, log_dir, transport, thresholds, n_faults - len(outcomes), case,
+                                kinds, outcomes, spurious, sessions)
         if progress is not None and len(outcomes) > before:
             progress(len(outcomes), n_faults)
-    doc = summarise(outcomes, thresholds, config.RobotConfig())
+    doc = summarise(outcomes, thresholds, config.RobotConfig(), lockstep)
+    units = {}
+    for s in sessions:
+        if "clock_unit_s" in s:
+            u = units.setdefault(f"{s['clock_unit_s']:g}", {"sessions": 0, "measured_right": 0})
+            u["sessions"] += 1
+            u["measured_right"] += s["measured_unit_s"] == s["clock_unit_s"]
     doc.update({"seed": seed, "time_scale": time_scale, "transport": transport, "wall_s": time.monotonic() - t0,
+                "sessions": len(sessions), "clock_units": units,
+                "bad_clock_sessions": sum("clock" in s for s in sessions),
+                "bad_clocks_refused": sum(s.get("refused", False) for s in sessions),
                 "spurious_aborts_before_injection": len(spurious),
                 "spurious_examples": [list(s) for s in spurious[:5]]})
     return doc
 
 
-def summarise(outcomes, th: GuardThresholds, robot: config.RobotConfig) -> dict:
+def summarise(outcomes, th: GuardThresholds, robot: config.RobotConfig, lockstep: bool = False) -> dict:
     per = {}
     for k in sorted({o.kind for o in outcomes}):
         os_ = [o for o in outcomes if o.kind == k]
@@ -260,8 +344,8 @@ def summarise(outcomes, th: GuardThresholds, robot: config.RobotConfig) -> dict:
                   "aborts": sum(o.aborted for o in os_), "missed": len(missed),
                   "worst_latency_s": max(lat) if lat else None,
                   "median_latency_s": float(np.median(lat)) if lat else None,
-                  "target_s": target_s(k, th, robot),
-                  "within_target": all(x <= target_s(k, th, robot) for x in lat),
+                  "target_s": target_s(k, th, robot, lockstep),
+                  "within_target": all(x <= target_s(k, th, robot, lockstep) for x in lat),
                   "unsafe": sum(len(o.unsafe) for o in os_), "logs_ok": all(o.log_ok for o in os_),
                   "reasons": {r: sum(o.reason == r for o in os_) for r in sorted({o.reason for o in os_})}}
     unsafe = [u for o in outcomes for u in o.unsafe]

@@ -28,16 +28,19 @@ evaluation's key alone: the robot placed at the environment's start pose of
 the case (as an operator would), the physics seeded by (seed, generation,
 individual, case), then the paper's reposition and the case, in lockstep.
 Random faults (``random_faults=RATE`` per robot hour) are drawn per attempt
-(the number of ``.unfinished-N`` logs of that evaluation), and only kinds that
-stop a case without counting (stale data, a lost link, a bad clock): so a
-run with faults, stops and resumes gives exactly the result of a run with
-none, and on any machine, under any load.
+(the number of ``.unfinished-N`` logs of that evaluation), start at a random
+control period of the case, and are kinds that stop a case without counting
+(stale data, a lost link, a bad clock); an attempt in which a random fault
+started never counts, whatever ended it (it is driven again after the
+resume).  So a run with faults, stops and resumes gives exactly the result of
+a run with none, on any machine, under any load.
 
 Fitness per case: ``gprobot.sim.fitness.case_fitness`` (spec: D = t/T,
 R_s = |r_s| / (w t), ``1 - D(1 - sqrt(R_s))``).
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -147,10 +150,12 @@ def make_robot_fitness(port_url: str, out_dir, cases: int = 2, env_name: str = "
         key = [int(spec.seed), int(g), int(i), int(c)]
         pose = world.start_poses[c % n_poses]
         faults = list(spec.faults)
+        random_fault, at_k = None, -1
         if spec.random_faults_per_hour > 0:
             fr = np.random.default_rng(key + [int(attempt), 0xFA17])
             if fr.random() < -np.expm1(-spec.random_faults_per_hour * limit / 3600.0):
-                faults.append(random_stopping_fault(fr, limit))
+                random_fault = random_stopping_fault(fr, 1.0)
+                at_k = int(fr.integers(0, max(1, int(limit / robot.control_period_s))))
         unit = spec.clock_unit_s
         emu = Emulator(world, start_pose=pose, robot=robot, effects=spec.effects or (),
                        seed=int(np.random.default_rng(key).integers(2 ** 31)), transport="lockstep",
@@ -160,7 +165,16 @@ def make_robot_fitness(port_url: str, out_dir, cases: int = 2, env_name: str = "
             with Bridge(url, robot=robot, thresholds=thresholds, start_pose=pose) as b:
                 if reposition:
                     b.reposition()
-                return b.run_case(Controller(sexpr, robot.turn_rate_rps), c, path, envd, limit)
+                injected = []
+
+                def on_period(k, t):
+                    if k == at_k and not injected:
+                        injected.append(emu.inject(random_fault))
+                r = b.run_case(Controller(sexpr, robot.turn_rate_rps), c, path, envd, limit, on_period=on_period)
+            if injected and r.counts:            # a fault started in this attempt: it never counts
+                note = f"a random {random_fault.kind} fault started in this attempt: driven again"
+                r = dataclasses.replace(r, counts=False, detail=f"{r.detail}; {note}" if r.detail else note)
+            return r
         finally:
             emu.stop()
 
@@ -186,9 +200,11 @@ def make_robot_fitness(port_url: str, out_dir, cases: int = 2, env_name: str = "
                             close()           # Ctrl-C or a bug mid-case: stop + brake now, not at exit
                             raise
                     if not r.counts:
+                        close()
                         raise SafetyStop(f"robot evaluation of generation {generation} individual {i} case {c} "
                                          f"stopped: {r.reason} ({r.detail}); fix it, then resume",
-                                         hint="gprobot evolve --resume DIR repeats no finished evaluation")
+                                         hint="gprobot evolve --resume DIR repeats no finished evaluation",
+                                         reason=r.cause)
                     e = {"generation": generation, "individual": i, "case": c, "sexpr": sexpr,
                          "survival_s": r.survival_s, "rotation_sum_rad": r.rotation_sum_rad,
                          "reason": r.reason, "attempt": attempt,
