@@ -186,6 +186,10 @@ def test_sensing_effects_change_what_they_should():
     assert np.std(noise[ok] - nom[ok]) == pytest.approx(0.02, rel=0.2)
     xt = np.array([_fire(env, p, "crosstalk:p=1") for p in poses])
     assert np.all(xt <= nom) and np.mean(xt < nom - 0.05) > 0.05
+    lobe = np.array([_fire(env, p, "lobe:width_deg=10") for p in poses])
+    assert np.all(lobe >= nom) and np.mean(lobe > nom + 0.05) > 0.05
+    reach = 5.0 * 2.0 ** -(15.0 / 10.0) ** 2 + C.RADIUS_M          # even the cone's edge echoes this far
+    assert np.array_equal(lobe[nom < reach - 0.002], nom[nom < reach - 0.002])
     dead = np.array([_fire(env, p, "dead_sonar:index=5,stuck_m=1.234") for p in poses])
     assert np.all(dead[:, 4] == 1.234) and np.array_equal(np.delete(dead, 4, 1), np.delete(nom, 4, 1))
 

@@ -31,6 +31,8 @@ crosstalk      out of library: with probability p per ping a sonar hears a
                neighbour's (left or right at random) echo when that is nearer
 dead_sonar     out of library: sonar ``index`` (1-based) always reads stuck_m
                (0 = no echo, i.e. the maximum)
+lobe           out of library: the beam's sensitivity falls off the axis; a ray at
+               angle phi from it echoes only within 5 m * 2^-(phi / width_deg)^2
 =============  ===============================================================
 
 Spec strings use gprobot's syntax: ``name:param=value,param=value;name2:...``
@@ -66,7 +68,8 @@ SPEED_SCALE = 13
 SPEED_DECAY = 14    # fraction per minute
 ROT_ACC = 15        # rad/s^2, 0 = unlimited
 TRANS_ACC = 16      # m/s^2, 0 = unlimited
-N_FX = 17
+LOBE_WIDTH = 17     # off-axis angle (rad) at which the detection range halves; 0 = off
+N_FX = 18
 
 ODOMETRY_PARAMS = ("distance", "heading")
 
@@ -281,8 +284,20 @@ class DeadSonar(Effect):
         fx[DEAD_VALUE] = self.stuck_m if self.stuck_m > 0.0 else SONAR_MAX_M
 
 
+@dataclass(frozen=True)
+class Lobe(Effect):
+    name: ClassVar[str] = "lobe"
+    in_library: ClassVar[bool] = False
+    ranges: ClassVar[dict] = {"width_deg": (1.0, 90.0)}
+    width_deg: float = 8.0
+
+    def apply(self, fx):
+        fx[LOBE_WIDTH] = self.width_deg * DEG
+
+
 EFFECTS: dict[str, type[Effect]] = {c.name: c for c in (
-    Specular, Beam, Noise, Ring, Blind, Latency, TurnGain, Speed, Accel, Odometry, Crosstalk, DeadSonar)}
+    Specular, Beam, Noise, Ring, Blind, Latency, TurnGain, Speed, Accel, Odometry, Crosstalk, DeadSonar,
+    Lobe)}
 EFFECT_NAMES: tuple[str, ...] = tuple(EFFECTS)
 
 

@@ -5,7 +5,7 @@ One case runs as one compiled loop over 1 ms substeps::
     substep s:  fire the sonars scheduled at s (all at every control period, or one
                 ring group at its own millisecond) at the pose of that millisecond
                 -> per ray: brute-force cast over every wall segment, blind zone,
-                   smooth specular loss (optionally one mirror bounce)
+                   smooth specular loss (optionally one mirror bounce), lobe range
                 -> nearest echo of the cone, range noise, cross-talk, dead sonar
                 -> + ring radius, rounded to 1 mm, held until the sonar fires again
             if s starts a control period: abort guard (< 0.40 m), THE interpreter
@@ -181,6 +181,8 @@ def sonar_range(segs, x, y, c, s_, i, rays, rp, fx, key, s, salt):
     px = x + radius * (c * ax - s_ * ay)             # the transducer, on the ring
     py = y + radius * (s_ * ax + c * ay)
     best = max_t
+    lobe = fx[E.LOBE_WIDTH]
+    half = fx[E.BEAM_HALF]
     for j in range(n_rays):
         lx = rays[i, j, 0]
         ly = rays[i, j, 1]
@@ -188,6 +190,10 @@ def sonar_range(segs, x, y, c, s_, i, rays, rp, fx, key, s, salt):
         dy = s_ * lx + c * ly
         t, seg = cast(segs, px, py, dx, dy, max_t)
         r = _echo(segs, px, py, dx, dy, t, seg, max_t, fx, key, s, i + salt, j)
+        if lobe > 0.0 and n_rays > 1:      # off-axis rays echo only from nearer surfaces
+            phi = (-half + 2.0 * half * j / (n_rays - 1)) / lobe
+            if r > max_t * 2.0 ** (-phi * phi):
+                r = max_t
         if r < best:
             best = r
     sa = fx[E.NOISE_ABS]
