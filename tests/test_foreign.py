@@ -288,7 +288,7 @@ def test_bad_generate_input(tmp_path):
     cases = [(dict(programs=["(IFLTE FR"]), "program 0"), (dict(runs=0), "runs"),
              (dict(log_dir=tmp_path / "full"), "not an empty directory"), (dict(time_limit_s=0.0), "time limit"),
              (dict(env="nowhere"), "no environment"), (dict(programs=[]), "at least one program"),
-             (dict(seed=-1), "seed")]
+             (dict(seed=-1), "seed"), (dict(effects=[E.Noise(), E.Noise()]), "distinct")]
     for kw, msg in cases:
         args = dict(programs=[CENTRING], effects="none", runs=1, log_dir=tmp_path / "new")
         args.update(kw)

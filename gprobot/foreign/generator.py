@@ -236,7 +236,7 @@ def _bar(total: int, on: bool):
     return None
 
 
-def generate(programs: Sequence[str], effects: str, runs: int, log_dir: str | os.PathLike,
+def generate(programs: Sequence[str], effects: str | Sequence[E.Effect], runs: int, log_dir: str | os.PathLike,
              env: str | os.PathLike | Environment = "corridor", seed: int = 0, tracker: bool = True,
              time_limit_s: float = C.TIME_LIMIT_S, truth_path: str | os.PathLike | None = None,
              truth_extra: dict | None = None, first_run: int = 0, progress: bool = False,
@@ -255,7 +255,12 @@ def generate(programs: Sequence[str], effects: str, runs: int, log_dir: str | os
             progs.append(Program.parse(str(text)))
         except ValueError as exc:
             raise UsageError(f"program {p} {str(text)!r}: {exc}") from None
-    fxs = E.parse_spec(effects)
+    if isinstance(effects, str):
+        fxs = E.parse_spec(effects)
+    else:
+        fxs = tuple(effects)
+        if not all(isinstance(e, E.Effect) for e in fxs) or len({e.name for e in fxs}) != len(fxs):
+            raise UsageError("effects must be a spec string or distinct gprobot.foreign effects")
     if not isinstance(runs, (int, np.integer)) or isinstance(runs, bool) or runs < 1:
         raise UsageError(f"runs must be a positive integer, got {runs!r}")
     if not isinstance(first_run, (int, np.integer)) or isinstance(first_run, bool) or first_run < 0:
