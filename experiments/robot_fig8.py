@@ -2,17 +2,20 @@
 
 Paper 4.3, Fig. 8: "Ten tests of the best individual which was evolved with the
 real robot ... The paths were recorded using the robot's odometry."  Here each
-test is a fitness case driven by the real bridge over a pty against the
-emulator (the simulator behind rFLEX), logged as a run log; the figure draws
-the logged odometry paths in the environment.  Test k starts at start pose
-k mod K of the environment (on a real robot the operator places it there).
+test is a fitness case driven by the real bridge against the emulator (the
+simulator behind rFLEX) - in lockstep on a virtual clock by default
+(``--realtime``: over a pty in real time) - logged as a run log; the figure
+draws the logged odometry paths in the environment.  Test k starts at start
+pose k mod K of the environment, placed as an operator would: within
+``--placement`` metres and 5x that many radians/10 of it (seeded by k).
 
-    python experiments/robot_fig8.py --quick          # 10 x 15 s
-    python experiments/robot_fig8.py                  # 10 x 300 s (the paper's), in real time
-    python experiments/robot_fig8.py --program runs/robot/best.sexpr
+    python experiments/robot_fig8.py --quick          # 10 x 15 s -> figures/robot_fig8_quick.*
+    python experiments/robot_fig8.py                  # 10 x 300 s (the paper's)
+    python experiments/robot_fig8.py --program figures/runs/robot_fig9/best.sexpr
 
-Writes ``figures/robot_fig8.png`` and ``figures/robot_fig8.json``; the run logs
-go to ``figures/runs/robot_fig8/``.
+Writes ``figures/robot_fig8.png`` and ``figures/robot_fig8.json`` (``--quick``:
+``*_quick``, never the committed results); the run logs go to
+``figures/runs/robot_fig8/``.
 """
 from __future__ import annotations
 
@@ -38,9 +41,12 @@ def main(argv=None) -> int:
     ap.add_argument("--effects", default="none", help="simulator effects the emulated robot has")
     ap.add_argument("--quick", action="store_true", help="15 s per test instead of 300 s")
     ap.add_argument("--time-limit", type=float, help="seconds per test (default 300, --quick 15)")
-    ap.add_argument("--time-scale", type=float, default=1.0,
-                    help="emulation speed (default real time; faster makes spurious link aborts likely on a busy machine)")
-    ap.add_argument("--out", default=str(ROOT / "figures" / "robot_fig8"))
+    ap.add_argument("--realtime", action="store_true", help="over a pty in real time instead of lockstep")
+    ap.add_argument("--time-scale", type=float, default=1.0, help="with --realtime: emulation speed")
+    ap.add_argument("--placement", type=float, default=0.05, metavar="M",
+                    help="operator placement error: uniform within +-M m and +-2M rad (default 0.05)")
+    ap.add_argument("--clock-unit", default="1ms", help="the emulated base's timestamp unit (default 1ms)")
+    ap.add_argument("--out", default=None)
     ap.add_argument("--no-run", action="store_true", help="redraw from the JSON and run logs of the last run")
     args = ap.parse_args(argv)
     sys.setswitchinterval(0.0005)
@@ -57,10 +63,15 @@ def main(argv=None) -> int:
     from gprobot.runlog import read_runlog
     from gprobot.sim.world import load_world
 
+    import numpy as np
+
+    from gprobot.b21.lockstep import parse_clock_unit
+
     prog = parse_program(read_program(args.program))
     world = load_world(args.env)
     limit = args.time_limit or (15.0 if args.quick else 300.0)
-    out = Path(args.out)
+    out = Path(args.out) if args.out else ROOT / "figures" / ("robot_fig8_quick" if args.quick else "robot_fig8")
+    unit = parse_clock_unit(args.clock_unit)
     logs = out.parent / "runs" / out.name
     if args.no_run:
         old = json.loads(out.with_suffix(".json").read_text())
@@ -68,13 +79,16 @@ def main(argv=None) -> int:
     if logs.exists():
         shutil.rmtree(logs)
     logs.mkdir(parents=True)
-    clock = Clock(args.time_scale)
+    clock = Clock(args.time_scale) if args.realtime else None
     envd = {"name": world.name, "file": str(world.path), "sha256": world.sha256}
     effects = () if args.effects in ("", "none") else args.effects
     runs = []
     for k in range(args.tests):
-        pose = world.start_poses[k % len(world.start_poses)]
-        emu = Emulator(world, start_pose=pose, clock=clock, seed=args.seed + k, effects=effects)
+        rng = np.random.default_rng([args.seed, k])
+        pose = np.asarray(world.start_poses[k % len(world.start_poses)], dtype=float) + \
+            rng.uniform(-1, 1, 3) * np.array([args.placement, args.placement, 2 * args.placement])
+        emu = Emulator(world, start_pose=pose, clock=clock, seed=args.seed + k, effects=effects,
+                       transport="pty" if args.realtime else "lockstep", clock_unit_s=unit)
         url = emu.start()
         try:
             with Bridge(url, start_pose=pose, clock=clock) as br:
@@ -89,7 +103,8 @@ def main(argv=None) -> int:
 
     survived = sum(r["reason"] == "time_limit" for r in runs)
     doc = {"schema": 1, "figure": "robot_fig8", "program": prog.sexpr, "environment": world.name,
-           "time_limit_s": limit, "time_scale": args.time_scale, "seed": args.seed, "effects": args.effects,
+           "time_limit_s": limit, "time_scale": args.time_scale if args.realtime else "lockstep",
+           "clock_unit_s": unit, "placement_m": args.placement, "seed": args.seed, "effects": args.effects,
            "survived": survived, "tests": runs,
            "command": " ".join(["python", "experiments/robot_fig8.py"] + (argv or sys.argv[1:]))}
     _plot(plt, world, logs, runs, limit, prog, out, doc, read_runlog)

@@ -171,6 +171,7 @@ def make_robot_fitness(port_url: str, out_dir, cases: int = 2, env_name: str = "
                     if k == at_k and not injected:
                         injected.append(emu.inject(random_fault))
                 r = b.run_case(Controller(sexpr, robot.turn_rate_rps), c, path, envd, limit, on_period=on_period)
+            emulated_case.robot_s = emu.clock.now()    # robot time of this session (bring-up included)
             if injected and r.counts:            # a fault started in this attempt: it never counts
                 note = f"a random {random_fault.kind} fault started in this attempt: driven again"
                 r = dataclasses.replace(r, counts=False, detail=f"{r.detail}; {note}" if r.detail else note)
@@ -208,6 +209,7 @@ def make_robot_fitness(port_url: str, out_dir, cases: int = 2, env_name: str = "
                     e = {"generation": generation, "individual": i, "case": c, "sexpr": sexpr,
                          "survival_s": r.survival_s, "rotation_sum_rad": r.rotation_sum_rad,
                          "reason": r.reason, "attempt": attempt,
+                         **({"robot_time_s": round(emulated_case.robot_s, 3)} if emulated else {}),
                          "raw": case_fitness(r.survival_s, r.rotation_sum_rad, fitness, case_robot),
                          "log": str(r.log_path.relative_to(out_dir)) if r.log_path else None}
                     journal.add(e)
