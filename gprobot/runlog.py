@@ -334,6 +334,9 @@ def _check_header(h: Any, path: Path, write: bool = False) -> None:
     for key in ("control_period_s", "time_limit_s"):
         if not _is_num(h[key]):
             raise bad(f"{key!r} must be a number")
+    bc = h.get("base_clock")              # optional: the base's report clock as measured (docs/runlog.md)
+    if bc is not None and not (isinstance(bc, dict) and _is_num(bc.get("unit_s")) and bc["unit_s"] > 0):
+        raise bad("'base_clock' must be an object with a positive 'unit_s' (seconds per timestamp tick)")
 
 
 def _parse_step(obj: dict, where: str, sources: tuple) -> tuple:
