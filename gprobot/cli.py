@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("gprobot.commands.run", "drive fitness cases on a B21r (or the emulator) and log them"),
     "record": ("gprobot.commands.record", "record run logs in a pseudo-reality with hidden effects"),
     "diagnose": ("gprobot.commands.diagnose", "diagnose the sim-to-real gap from run logs"),
+    "sweep": ("gprobot.commands.sweep", "GP runs over a grid of seeds x settings, on Dask (docs/cluster.md)"),
 }
 
 
