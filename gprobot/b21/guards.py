@@ -52,7 +52,7 @@ import numpy as np
 
 from .. import config
 from ..errors import SafetyStop
-from ..runlog import END_REASONS
+from ..outcome import GUARD_REASONS
 from . import rflex
 from .baseclock import BaseTime
 from .reasons import Cause, Stale, as_cause
@@ -129,7 +129,7 @@ class GuardThresholds:
                 raise ValueError(f"GuardThresholds.{f} must be a positive number, got {v!r}")
 
 
-REASONS = tuple(r for r in END_REASONS if r != "time_limit")   # the trips' run-log reasons (one list)
+REASONS = GUARD_REASONS           # the trips' run-log reasons (gprobot/outcome.py: one list)
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,7 @@
 
 A :class:`Cause` is the specific condition (a sonar inside the abort
 distance, odometry stale, the base's clock running backwards, ...).  Each
-cause maps to one run-log end reason (``gprobot.runlog.END_REASONS``, the one
+cause maps to one run-log end reason (``gprobot.outcome.GUARD_REASONS``, from the one
 shared list) and says whether a case that ended on it is a fitness
 evaluation (the controller or the world ended it) or not (the link, the
 data or the operator did; the evolution stops and the case is driven again).
@@ -14,7 +14,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 
-from ..runlog import END_REASONS
+from ..outcome import GUARD_REASONS
 
 
 class Cause(str, enum.Enum):
@@ -56,7 +56,7 @@ _END = {
     Cause.LINK_DOWN: "link_lost", Cause.LINK_SILENT: "link_lost", Cause.BAD_FRAMES: "link_lost",
     Cause.WRITE_FAILED: "link_lost", Cause.OPERATOR: "operator",
 }
-assert set(_END.values()) <= set(END_REASONS)
+assert set(_END.values()) == set(GUARD_REASONS)
 _COUNTS = frozenset({Cause.SONAR_RANGE, Cause.BUMPER, Cause.CONTROLLER_OVERRUN, Cause.CONTROLLER_RAISED})
 #: a generic cause for each end reason, for callers that name only the reason
 DEFAULT_CAUSE = {"sonar_abort": Cause.SONAR_RANGE, "bump": Cause.BUMPER, "watchdog": Cause.NO_COMMAND,
