@@ -57,7 +57,7 @@ def test_random_populations_are_bit_identical(threads):
     for seed in (1, 2):
         pop = _random(150, seed)
         _same(plain.evaluate_cases(pop), memod.evaluate_cases(pop))
-    walked, simulated = memod.memo_table().counts.sum(axis=0)
+    walked, simulated, _ = memod.memo_table().counts.sum(axis=0)
     assert simulated < walked          # states were shared, between programs and between calls
 
 
@@ -98,7 +98,7 @@ def test_a_small_budget_evicts_and_changes_nothing():
     _same(plain, tiny.evaluate_cases(pop))
     table = tiny.memo_table()
     assert table.evictions > 0
-    assert table.cap == table.max_nodes and table.nbytes <= 0.3e6 + 1
+    assert table.nbytes <= 0.3e6 + 1
 
 
 def test_a_repeated_population_simulates_nothing_new():

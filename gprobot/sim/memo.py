@@ -27,8 +27,9 @@ state sits at steps 0, 1, 3, 7, ... of the same history, and a detected cycle is
 of states, so of every program that reaches them.  The walker replays Brent's
 bookkeeping from the stored poses; a node created by a jump carries the jumped step.
 
-Memory: the Python edge grows the arrays by doubling up to a node budget and, when a
-case's table is full, empties it (a miss only re-simulates, results never change).
+Memory: the arrays are allocated once at a node budget (only written pages become
+resident) and a case's table is emptied when full (a miss only re-simulates, results
+never change).
 """
 from __future__ import annotations
 
@@ -151,8 +152,8 @@ def memo_case(codes, spans, offsets, lo, world, pose0, rp, bearings, fx, seed, c
               survival, rotation, reason, raw, counts):
     """Evaluate programs ``lo..n-1`` in one fitness case through its memo table.
 
-    Fills ``survival[i]`` etc.; ``counts`` += (periods walked in the table, periods
-    simulated).  Returns the first program not done: n when all are, else the one that
+    Fills ``survival[i]`` etc.; ``counts`` += (table look-ups, periods simulated, look-ups
+    that missed).  Returns the first program not done: n when all are, else the one that
     found the table full (its partial nodes are valid; the caller makes room and calls
     again from there).
     """
@@ -226,6 +227,7 @@ def memo_case(codes, spans, offsets, lo, world, pose0, rp, bearings, fx, seed, c
                         power *= 2
                 continue
             # a state nobody reached: simulate from `node` on, adding nodes as we go
+            counts[2] += 1
             pose[0] = posen[node, 0]
             pose[1] = posen[node, 1]
             pose[2] = posen[node, 2]
@@ -313,34 +315,37 @@ def aux_width(fx: np.ndarray, rp: np.ndarray, n_sonars: int) -> int:
 
 
 class MemoTable:
-    """The node tables of all fitness cases (numpy arrays, grown and emptied here).
+    """The node tables of all fitness cases (numpy arrays, emptied here when full).
 
-    ``max_nodes`` bounds the nodes per case; a full table is emptied (eviction never
-    changes a result: a later visit re-simulates).
+    ``max_nodes`` bounds the nodes per case.  The arrays are allocated once at that
+    size with ``np.empty``: the operating system backs only the pages nodes are written
+    to, so resident memory grows with the nodes actually made and nothing is ever copied.
+    A full table is emptied (eviction never changes a result: a later visit re-simulates).
     """
-
-    INITIAL = 1 << 14
 
     def __init__(self, n_cases: int, aux: int, max_nodes: int):
         self.n_cases = n_cases
         self.aux_width = aux
         self.max_nodes = max(2, int(max_nodes))
         self.nn = np.zeros((n_cases, 1), dtype=np.int64)
-        self.counts = np.zeros((n_cases, 2), dtype=np.int64)   # walked, simulated (cumulative)
+        #: cumulative per case: table look-ups, periods simulated (nodes made), look-ups that missed
+        self.counts = np.zeros((n_cases, 3), dtype=np.int64)
         self.evictions = 0
-        self._alloc(min(self.INITIAL, self.max_nodes))
+        c, cap = n_cases, self.max_nodes
+        self.child = np.empty((c, cap, 3), np.int32)
+        self.kstep = np.empty((c, cap), np.int32)
+        self.rotn = np.empty((c, cap))
+        self.posen = np.empty((c, cap, 3))
+        self.status = np.empty((c, cap), np.int8)
+        self.flags = np.empty((c, cap), np.int8)
+        self.red = np.empty((c, cap, N_RED))
+        self.aux = np.empty((c, cap, aux))
 
-    def _alloc(self, cap: int, keep: int = 0) -> None:
-        c = self.n_cases
-        new = dict(child=np.empty((c, cap, 3), np.int32), kstep=np.empty((c, cap), np.int32),
-                   rotn=np.empty((c, cap)), posen=np.empty((c, cap, 3)), status=np.empty((c, cap), np.int8),
-                   flags=np.empty((c, cap), np.int8), red=np.empty((c, cap, N_RED)),
-                   aux=np.empty((c, cap, self.aux_width)))
-        if keep:
-            for name, arr in new.items():
-                arr[:, :keep] = getattr(self, name)[:, :keep]
-        self.__dict__.update(new)
-        self.cap = cap
+    def hit_rate(self, counts=None) -> float:
+        """Share of the periods a batch evaluated whose state was already in the table."""
+        walked, simulated, missed = (self.counts if counts is None else counts).sum(axis=0)
+        hits = walked - missed
+        return float(hits / (hits + simulated)) if hits + simulated else 0.0
 
     @property
     def nodes(self) -> int:
@@ -351,18 +356,14 @@ class MemoTable:
         return sum(getattr(self, k).nbytes for k in ("child", "kstep", "rotn", "posen", "status", "flags",
                                                       "red", "aux"))
 
+    @property
+    def used_bytes(self) -> int:
+        """Bytes of the nodes made (what is resident of the reserved ``nbytes``)."""
+        return self.nodes * self.bytes_per_node(self.aux_width)
+
     @staticmethod
     def bytes_per_node(aux: int) -> int:
         return 3 * 4 + 4 + 8 + 3 * 8 + 1 + 1 + N_RED * 8 + aux * 8
-
-    def make_room(self, full_cases) -> None:
-        """Double the tables, or at the node budget empty the full cases' tables."""
-        if self.cap < self.max_nodes:
-            self._alloc(min(2 * self.cap, self.max_nodes), keep=int(self.nn.max()))
-        else:
-            for c in full_cases:
-                self.nn[c, 0] = 0
-                self.evictions += 1
 
     def evaluate(self, population, world_arrays, starts, rp, bearings, fx, seed, kind,
                  survival, rotation, reason, raw) -> None:
@@ -379,7 +380,9 @@ class MemoTable:
             full = [c for c in range(self.n_cases) if done[c] < n]
             if not full:
                 return
-            if any(done[c] == lo[c] and before[c] <= 1 and self.cap >= self.max_nodes for c in full):
+            if any(done[c] == lo[c] and before[c] <= 1 for c in full):
                 raise RuntimeError("the memo node budget cannot hold one fitness case")
             lo[:] = done
-            self.make_room(full)
+            for c in full:                       # empty the full tables and go on from there
+                self.nn[c, 0] = 0
+                self.evictions += 1
