@@ -191,3 +191,21 @@ def test_an_emulated_evolution_with_faults_and_pauses_ends_as_one_without(tmp_pa
     keys = [(e["generation"], e["individual"], e["case"]) for e in lines]
     assert len(keys) == len(set(keys)) == 2 * 4 * 2           # nothing evaluated twice, nothing lost
     assert len(list((tmp_path / "faulty").rglob("*.unfinished-*"))) == p1
+
+
+def test_one_impossible_timestamp_refreshes_nothing_three_in_a_row_are_a_clock_jump():
+    """A corrupted frame whose checksum still matches (1 in 256) must not poison the clock."""
+    from gprobot.b21.baseclock import JUMP_REPORTS, BaseTime
+    bt = BaseTime()
+    bt.set_unit(1e-6)
+    t = 5.0
+    for _ in range(20):
+        assert bt.data_time(int(t * 1e6), t + 0.002) == pytest.approx(t + 0.002, abs=1e-9)   # offset: 2 ms
+        t += 0.025
+    assert bt.data_time(int(t * 1e6) ^ 0x40000000, t) == -np.inf     # from the far future: ignored
+    assert bt.backwards is None and bt.implausible == 1
+    assert bt.data_time(int(t * 1e6), t + 0.002) == pytest.approx(t + 0.002, abs=1e-9)      # unharmed
+    for k in range(JUMP_REPORTS):                                      # the clock really jumped 100 s back
+        t += 0.025
+        assert bt.data_time(int((t - 100.0) * 1e6), t + 0.002) == -np.inf
+        assert (bt.backwards is not None) == (k == JUMP_REPORTS - 1)

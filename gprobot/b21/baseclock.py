@@ -10,6 +10,11 @@ picks the one of :data:`UNITS` under which the base's clock keeps pace with
 the host's, or refuses with one message when none fits, when the clock does
 not advance, or when it runs backwards.
 
+A single timestamp that cannot be right - later than its receive time, or more
+than ``LATE_S`` before it (a corrupted frame whose checksum still matched,
+1 in 256 of corrupted frames) - refreshes nothing and leaves the estimate
+alone; ``JUMP_REPORTS`` of them in a row mean the clock jumped (a stop).
+
 With the unit known, :class:`BaseTime` maps each report onto the host clock:
 ``t_rx - ts*unit = offset + delay`` with delay >= 0, so the smallest
 ``t_rx - ts*unit`` over a window estimates the offset, and a report's data
@@ -29,6 +34,9 @@ import numpy as np
 UNITS = (1e-6, 1e-5, 1e-4, 1e-3)
 UNIT_NAMES = {1e-6: "1 us", 1e-5: "10 us", 1e-4: "100 us", 1e-3: "1 ms"}
 BACKWARDS_JUMP_S = 0.05      # a timestamp this far behind the last one is a clock running backwards
+AHEAD_S = 0.05               # a report cannot be made later than received (beyond the offset's error) ...
+LATE_S = 2.0                 # ... and one received later than this after it was made is implausible too
+JUMP_REPORTS = 3             # this many implausible timestamps in a row: the base's clock has jumped
 
 
 def _delta32(a: int, b: int) -> int:
@@ -140,6 +148,8 @@ class BaseTime:
         self._mins: deque = deque()            # (t_rx, t_rx - ts), delays increasing: a sliding minimum
         self.offset_s = math.nan
         self.backwards: tuple[float, float] | None = None   # (t_rx, jump s) of the first backwards jump
+        self.implausible = 0                   # implausible timestamps seen (refreshed nothing)
+        self._run = 0                          # ... in a row
 
     def set_unit(self, unit_s: float) -> None:
         """Use a known unit (a test's fake base; a measurement from an earlier session)."""
@@ -171,9 +181,18 @@ class BaseTime:
             self._base_s = raw * u
         else:                                  # unwrap the 32-bit counter
             step = _delta32(raw, self._last_raw) * u
+            cand = self._base_s + step
+            if math.isfinite(self.offset_s) and not (
+                    t_rx - self.offset_s - LATE_S <= cand <= t_rx - self.offset_s + AHEAD_S):
+                self.implausible += 1          # a timestamp that cannot be right: it refreshes nothing
+                self._run += 1
+                if self._run >= JUMP_REPORTS and self.backwards is None:
+                    self.backwards = (t_rx, cand - (t_rx - self.offset_s))
+                return -math.inf
             if step < -BACKWARDS_JUMP_S and self.backwards is None:
                 self.backwards = (t_rx, step)
-            self._base_s += step
+            self._base_s = cand
+        self._run = 0
         self._last_raw = raw
         d = t_rx - self._base_s
         q = self._mins

@@ -45,6 +45,7 @@ from .emulator import Emulator
 from .faults import Fault
 from .guards import Clock, GuardThresholds
 from .lockstep import VirtualClock
+from .reasons import Cause
 
 EVENT_KINDS = ("near_obstacle", "bump", "invisible")
 STALE_KINDS = ("stall_sonar", "stall_odometry", "stall_dio", "stall_all", "drop", "corrupt", "delay",
@@ -240,8 +241,8 @@ def _one_session(rng, clock, world, log_dir, transport, th, n_left, case0, kinds
             if not injected:
                 spurious.append((kind, r.reason, r.detail))
                 emu.clear_faults()
-                if bridge.link.lost:
-                    break
+                if bridge.link.lost or r.steps == 0 or (r.cause is not None and r.cause == Cause.BASE_CLOCK):
+                    break                 # the base cannot be armed again: a fresh session
                 continue
             rec = state["rec"]
             if kind == "operator":
@@ -279,7 +280,8 @@ def _one_session(rng, clock, world, log_dir, transport, th, n_left, case0, kinds
                                          r.reason, unsafe, log_ok, r.detail, str(path)))
             n_left -= 1
             emu.clear_faults()
-            if kind in ("disconnect", "clock_backwards", "clock_freeze") or bridge.link.lost:
+            if kind in ("disconnect", "clock_backwards", "clock_freeze") or bridge.link.lost or \
+                    r.cause == Cause.BASE_CLOCK:
                 break                                 # a fresh base (and clock) for the next fault
             clock.sleep(0.2)
     finally:

@@ -378,7 +378,9 @@ class Guard:
                 td = self.base_time.data_time(rep.timestamp, t, _stream(rep))
                 if self.base_time.backwards is not None and self._state == _ARMED:
                     self.trip(Cause.BASE_CLOCK, f"the base's report clock jumped "
-                              f"{-self.base_time.backwards[1]:.3f} s backwards", t_detect=t)
+                              f"{self.base_time.backwards[1]:+.3f} s", t_detect=t)
+                if not math.isfinite(td):
+                    return                     # a timestamp that cannot be right: the report refreshes nothing
             if isinstance(rep, rflex.SonarReport):
                 idx = s.on_sonar(rep, td)
                 if idx:
@@ -595,7 +597,7 @@ class Guard:
             if st is not None:
                 raise SafetyStop(f"cannot start motion: {st.detail}", reason=st.cause)
             if self.base_time.backwards is not None:
-                raise SafetyStop("cannot start motion: the base's report clock ran backwards",
+                raise SafetyStop("cannot start motion: the base's report clock jumped",
                                  reason=Cause.BASE_CLOCK)
             if mode == "case":
                 m = float(np.min(s.sonar_m))
