@@ -330,3 +330,42 @@ def test_normals_point_into_free_space(world):
     probe = mid + 1e-4 * world.arrays.normals
     assert np.all(shapely.contains_xy(world.free_space, probe[:, 0], probe[:, 1]))
     np.testing.assert_allclose(np.hypot(*world.arrays.normals.T), 1.0)
+
+
+# --- the exact cone sonar (gprobot/sim/cone.py, a measured option) ----------------------
+def test_cone_range_matches_shapely(world):
+    from shapely.geometry import Polygon
+
+    from gprobot.sim import cone
+    rng = np.random.default_rng(11)
+    walls = walls_of(world.arrays.segments)
+    inner = world.free_space.buffer(-0.3)
+    half = math.radians(15.0)
+    checked = 0
+    while checked < 150:
+        x, y = rng.uniform(*inner.bounds[0::2]), rng.uniform(*inner.bounds[1::2])
+        if not inner.contains(Point(x, y)):
+            continue
+        a = rng.uniform(-math.pi, math.pi)
+        got = cone.cone_range(world.arrays.segments, x, y, math.cos(a), math.sin(a), math.cos(half),
+                              math.sin(half), MAX_T)
+        arc = [(x + 1.2 * MAX_T * math.cos(a + t), y + 1.2 * MAX_T * math.sin(a + t))
+               for t in np.linspace(-half, half, 64)]
+        hit = walls.intersection(Polygon([(x, y)] + arc))
+        want = min(Point(x, y).distance(hit), MAX_T) if not hit.is_empty else MAX_T
+        assert got == pytest.approx(want, abs=TOL_M)
+        checked += 1
+
+
+def test_cone_reads_no_longer_than_the_ray_fan(world):
+    from gprobot.config import RobotConfig, SonarConfig, sonar_bearings_rad
+    from gprobot.sim import cone, kernel
+    from gprobot.sim.simulator import robot_params
+    rp = robot_params(RobotConfig(), SonarConfig())
+    fx = kernel.fx_.NOMINAL.copy()
+    rays = kernel.ray_table(sonar_bearings_rad(), rp, fx)
+    fan, scratch = np.empty(24), np.empty(24)
+    for pose in world.start_poses:
+        kernel.sense(world.arrays, pose[0], pose[1], pose[2], rays, rp, fx, 0, 0, 0, fan, scratch)
+        exact = cone.cone_readings(world, pose, SonarConfig().half_angle_rad, rp)
+        assert np.all(exact <= fan + 1e-12) and np.any(exact < fan - 1e-6)
