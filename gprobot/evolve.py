@@ -20,7 +20,8 @@ sources in ``docs/gp.md``):
 All randomness comes from ONE ``numpy.random.Generator`` (PCG64 seeded with a
 ``SeedSequence``) that is passed explicitly as ``rng`` to every operator; no
 module-global random state, and nothing feeds the generator from an unordered
-container (DEAP #177/#190, ``shared/style.md``).
+container (a set's order depends on hashing, which would make a run depend on
+more than its seed).
 """
 from __future__ import annotations
 
@@ -46,6 +47,7 @@ _ARITY = tree.ARITY.astype(np.int64)
 assert tree.FUNCTIONS == tuple(range(_N_FUNCTIONS)) and tree.TERMINALS[0] == _N_FUNCTIONS
 
 OPERATORS = ("crossover", "reproduction", "mutation")
+_UNIFORMS_FIRST = 256          # uniforms drawn for a random tree before it asks for more (fixes the stream)
 
 
 def make_rng(seed: int) -> np.random.Generator:
@@ -101,7 +103,7 @@ def _random_tree_kernel(u, max_depth, full, root_function, out):
 def _random_tree(rng: np.random.Generator, max_depth: int, full_method: bool, root_function: bool) -> np.ndarray:
     if isinstance(max_depth, bool) or not isinstance(max_depth, (int, np.integer)) or max_depth < 0:
         raise ValueError(f"a tree depth must be an integer >= 0, got {max_depth!r}")
-    u = rng.random(256)
+    u = rng.random(_UNIFORMS_FIRST)
     while True:
         out = np.empty(len(u), np.uint8)
         n = _random_tree_kernel(u, int(max_depth), full_method, root_function, out)
@@ -137,8 +139,9 @@ def _depth(codes: np.ndarray) -> int:
     return int(tree.node_depths_kernel(codes).max())
 
 
-def ramped_half_and_half(rng: np.random.Generator, n: int, min_depth: int = 2, max_depth: int = 6,
-                         duplicate_retries: int = 100) -> tree.Population:
+def ramped_half_and_half(rng: np.random.Generator, n: int, min_depth: int = GPConfig.init_min_depth,
+                         max_depth: int = GPConfig.init_max_depth,
+                         duplicate_retries: int = GPConfig.duplicate_retries) -> tree.Population:
     """Koza's ramped half-and-half: ``n`` trees spread equally over depths min..max.
 
     Depth ``d`` gets ``n // k`` trees (k = number of depths), the first
@@ -192,7 +195,8 @@ def _splice(codes: np.ndarray, spans: np.ndarray, point: int, sub: np.ndarray) -
 
 
 def crossover(rng: np.random.Generator, parent1: np.ndarray, parent2: np.ndarray,
-              max_depth: int = 17, p_internal: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
+              max_depth: int = GPConfig.max_depth,
+              p_internal: float = GPConfig.p_internal_point) -> tuple[np.ndarray, np.ndarray]:
     """Koza's subtree crossover: swap one random subtree of each parent.
 
     Points are chosen with :func:`_pick_point` (90 % internal / 10 % leaf).
@@ -219,8 +223,8 @@ def _crossover(rng, parent1, parent2, max_depth, p_internal):
     return c1, c2, rejected
 
 
-def mutation(rng: np.random.Generator, parent: np.ndarray, max_depth: int = 17,
-             mutation_max_depth: int = 4) -> np.ndarray:
+def mutation(rng: np.random.Generator, parent: np.ndarray, max_depth: int = GPConfig.max_depth,
+             mutation_max_depth: int = GPConfig.mutation_max_depth) -> np.ndarray:
     """Subtree mutation: a uniformly chosen point is replaced by a GROW tree.
 
     The new subtree has depth <= ``min(mutation_max_depth, max_depth - depth
@@ -245,7 +249,7 @@ def reproduction(parent: np.ndarray) -> np.ndarray:
     return np.array(parent, dtype=np.uint8, copy=True)
 
 
-def tournament(rng: np.random.Generator, raw: np.ndarray, size: int = 7) -> int:
+def tournament(rng: np.random.Generator, raw: np.ndarray, size: int = GPConfig.tournament_size) -> int:
     """Tournament selection on raw fitness (minimised).
 
     ``size`` contestants are drawn uniformly with replacement; the one with the
@@ -375,9 +379,6 @@ class RunResult:
     seed: int
     already_finished: bool = False   # resume found nothing left to do
     out_dir: Path | None = None
-
-
-RECORDS = ("stats.jsonl", "best.sexpr", ckpt.FILENAME)
 
 
 def _write_records(out_dir: Path, history: Sequence[dict], best_sexpr: str) -> None:

@@ -10,8 +10,14 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-REASON_STYLE = {"time_limit": ("o", "tab:green"), "sonar_abort": ("x", "tab:orange"),
-                "bump": ("X", "tab:red")}
+from .config import RobotConfig  # noqa: E402
+from .outcome import BUMP, SONAR_ABORT, TIME_LIMIT  # noqa: E402
+
+#: the marker at the end of a path, by why the case ended
+REASON_STYLE = {TIME_LIMIT: ("o", "tab:green"), SONAR_ABORT: ("x", "tab:orange"), BUMP: ("X", "tab:red")}
+START_ARROW_M = 0.3          # length of the arrow that marks a start pose
+FIGURE_INCHES = 6.0          # the longer side of the environment, drawn
+DPI = 130
 
 
 def draw_world(ax, world, start_poses: bool = True) -> None:
@@ -26,14 +32,14 @@ def draw_world(ax, world, start_poses: bool = True) -> None:
         ax.fill(x, y, color="0.6", zorder=0)
     if start_poses:
         for x, y, th in world.start_poses:
-            ax.annotate("", xy=(x + 0.3 * np.cos(th), y + 0.3 * np.sin(th)), xytext=(x, y),
+            ax.annotate("", xy=(x + START_ARROW_M * np.cos(th), y + START_ARROW_M * np.sin(th)), xytext=(x, y),
                         arrowprops=dict(arrowstyle="->", color="0.4"))
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
 
 
-def draw_path(ax, pose: np.ndarray, reason: str = "", radius_m: float = 0.267, label: str | None = None,
+def draw_path(ax, pose: np.ndarray, reason: str = "", radius_m: float = RobotConfig().radius_m, label: str | None = None,
               color=None) -> None:
     """A path with the robot's disc where it ended, marked by why it ended."""
     line, = ax.plot(pose[:, 0], pose[:, 1], lw=0.8, label=label, color=color)
@@ -52,7 +58,7 @@ def paths_figure(world, trajectories: Sequence, title: str = "", labels: Iterabl
     fig = None
     if ax is None:
         w, h = np.ptp(world.segments[:, [0, 2]]), np.ptp(world.segments[:, [1, 3]])
-        scale = 6.0 / max(w, h)
+        scale = FIGURE_INCHES / max(w, h)
         fig, ax = plt.subplots(figsize=(max(3.0, w * scale + 1.5), max(3.0, h * scale + 0.8)))
     draw_world(ax, world)
     labels = list(labels) if labels is not None else [None] * len(trajectories)
@@ -69,6 +75,6 @@ def save(fig, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
+    fig.savefig(path, dpi=DPI)
     plt.close(fig)
     return path

@@ -24,7 +24,7 @@ from typing import Iterable, Sequence
 import numba
 import numpy as np
 
-# --- the primitive set (paper 3.1, 3.2; spec "Terminals", "Functions") -----
+# --- the primitive set (paper 3.1, 3.2; docs/conventions.md "Terminals", "Functions") --
 IFLTE, PROGN2, FL, FM, FR, BL, BM, BR, SS, EDG, MSD, TL, RHALT, TR = range(14)
 
 NAMES = ("IFLTE", "PROGN2", "FL", "FM", "FR", "BL", "BM", "BR", "SS",
@@ -33,8 +33,6 @@ ARITY = np.array([4, 2, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0], dtype=np.int8)
 OPCODE = {name: code for code, name in enumerate(NAMES)}
 FUNCTIONS = (IFLTE, PROGN2)
 TERMINALS = tuple(range(FL, TR + 1))
-SENSOR_TERMINALS = (FL, FM, FR, BL, BM, BR, SS)
-MOTOR_TERMINALS = (TL, RHALT, TR)
 N_OPCODES = len(NAMES)
 
 

@@ -95,6 +95,8 @@ def test_resume_takes_no_other_settings(tmp_path, capsys):
     capsys.readouterr()
     assert run_cli("evolve", "--resume", out, "--population", "9") == 2
     assert "do not also give --population" in capsys.readouterr().err
+    assert run_cli("evolve", "--resume", out, "--env", "large") == 2
+    assert "do not also give --env" in capsys.readouterr().err
     assert run_cli("evolve", "--resume", out, "--no-progress") == 0
     assert "already finished" in capsys.readouterr().out
 
@@ -132,7 +134,8 @@ def test_a_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
                    check=True, env=env, capture_output=True, timeout=300)
     assert (killed / "stats.jsonl").read_text() == (whole / "stats.jsonl").read_text()
     assert (killed / "best.sexpr").read_text() == (whole / "best.sexpr").read_text()
-    assert n_before < 6 or proc.returncode == 0      # it was killed mid-run (or had just finished)
+    # it really was killed mid-run: after two generations were recorded, before the sixth
+    assert proc.returncode == -signal.SIGKILL and 2 <= n_before < 6
 
 
 def test_robot_options_need_a_robot(tmp_path, capsys):

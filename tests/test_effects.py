@@ -1,4 +1,6 @@
 """The effect library: specs, the parameter vector, and that each effect changes its stage only."""
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -29,12 +31,26 @@ def test_bad_specs_are_usage_errors(bad):
         fx.parse_spec(bad)
 
 
-def test_every_effect_is_documented_with_ranges_and_part():
-    for name, cls in fx.EFFECTS.items():
-        assert cls.__doc__ and "ignature" in cls.__doc__, name   # expected signature documented
-        assert cls.part in ("sensing", "actuation", "odometry")
-        assert cls.ranges
-    assert "crosstalk" not in fx.LIBRARY and len(fx.LIBRARY) == 10
+@pytest.mark.parametrize("name", sorted(fx.EFFECTS))
+def test_every_effect_has_a_part_and_a_range_that_is_enforced(name):
+    cls = fx.EFFECTS[name]
+    assert cls.part in ("sensing", "actuation", "odometry")
+    fields = [f.name for f in dataclasses.fields(cls)]
+    assert fields and set(cls.ranges) == set(fields)          # every parameter has a range, no stray one
+    for key, (lo, hi, _unit) in cls.ranges.items():
+        assert lo < hi, key
+        for value in (lo, hi):                                # both ends are accepted and round-trip
+            e = fx.parse_spec(f"{name}:{key}={value}")
+            assert fx.parse_spec(fx.format_spec(e)) == e and getattr(e[0], key) == value
+        for value in (lo - 1, hi + 1):                        # outside the range is bad input
+            with pytest.raises(UsageError, match="outside its range"):
+                fx.parse_spec(f"{name}:{key}={value}")
+    # the default instance is on: it moves the parameter vector away from the nominal simulator
+    assert not np.array_equal(fx.pack((cls(),)), fx.NOMINAL)
+
+
+def test_crosstalk_is_the_one_effect_left_out_of_the_library():
+    assert set(fx.EFFECTS) - set(fx.LIBRARY) == {"crosstalk"} and len(fx.LIBRARY) == 10
 
 
 @pytest.mark.parametrize("spec, changes", [

@@ -288,3 +288,41 @@ def test_bad_seed_is_a_usage_error():
     for bad in (-1, 1.5, "3", True):
         with pytest.raises(UsageError):
             evolve.make_rng(bad)
+
+
+_THREADS_SCRIPT = """
+import json, sys
+import numba
+assert numba.config.NUMBA_NUM_THREADS == 2, numba.config.NUMBA_NUM_THREADS
+asked = []
+_set = numba.set_num_threads
+numba.set_num_threads = lambda n: (asked.append(int(n)), _set(n))[1]
+from gprobot import evolve
+from gprobot.config import GPConfig, RobotConfig
+from gprobot.sim import effects
+from gprobot.sim.simulator import Simulator
+fx = (effects.RangeNoise(sigma_m=0.05, rel=0.02), effects.Crosstalk(p=0.2))
+cfg = GPConfig(population=12, generations=2, tournament_size=3)
+out = {}
+for threads in (1, 2):
+    del asked[:]
+    sim = Simulator("corridor", cases=2, effects=fx, seed=9, threads=threads, robot=RobotConfig(time_limit_s=30.0))
+    res = evolve.run(cfg, sim, seed=4)
+    out[threads] = {"history": res.history, "asked": sorted(set(asked))}
+json.dump(out, sys.stdout)
+"""
+
+
+def test_a_run_does_not_depend_on_the_thread_count():
+    """Run in a child that numba lets use 2 threads, whatever this process was limited to."""
+    import json
+    import os
+    import subprocess
+    import sys
+    env = dict(os.environ, NUMBA_NUM_THREADS="2")
+    proc = subprocess.run([sys.executable, "-c", _THREADS_SCRIPT], env=env, capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out = json.loads(proc.stdout)
+    assert out["2"]["asked"] == [2] and 1 in out["1"]["asked"]    # numba really was set to 2 threads, then 1
+    assert out["1"]["history"] == out["2"]["history"]

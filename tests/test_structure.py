@@ -81,7 +81,8 @@ def test_no_import_cycle_among_gprobot_modules():
 
 def test_every_module_imports():
     code = "import importlib, sys\nfor m in sys.argv[1:]:\n    importlib.import_module(m)"
-    subprocess.run([sys.executable, "-c", code, *MODULES], check=True, capture_output=True, timeout=300)
+    importable = [m for m in MODULES if not m.endswith(".__main__")]     # a __main__ runs its command
+    subprocess.run([sys.executable, "-c", code, *importable], check=True, capture_output=True, timeout=300)
 
 
 def test_one_list_of_end_reasons():

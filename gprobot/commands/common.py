@@ -6,6 +6,7 @@ import json
 import sys
 from pathlib import Path
 
+from ..config import DEFAULT_ENV, FITNESS_FUNCTIONS, GPConfig
 from ..errors import UsageError
 
 JSON_SCHEMA = 1
@@ -13,9 +14,9 @@ JSON_SCHEMA = 1
 
 def read_program(text_or_path: str) -> str:
     """An s-expression given on the command line, or the path of a file holding one."""
+    from ..tree import NAMES, TERMINALS
     s = text_or_path.strip()
-    if s.startswith("(") or s.upper() in ("FL", "FM", "FR", "BL", "BM", "BR", "SS", "EDG", "MSD",
-                                         "TL", "RHALT", "TR"):
+    if s.startswith("(") or s.upper() in {NAMES[op] for op in TERMINALS}:
         return s
     p = Path(text_or_path)
     if p.is_file():
@@ -61,19 +62,24 @@ def load_world_or_fail(name: str):
     return load_world(name)
 
 
+def shorten(text: str, limit: int) -> str:
+    """``text`` cut to ``limit`` characters, ending in '...' when cut (long programs in summaries)."""
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
 def print_json(doc: dict) -> None:
     json.dump({"schema": JSON_SCHEMA, **doc}, sys.stdout, indent=2, default=float)
     sys.stdout.write("\n")
 
 
-def add_sim_options(p: argparse.ArgumentParser, cases_default: int = 3) -> None:
-    p.add_argument("--env", default="corridor", metavar="ENV",
-                   help="environment id (corridor, large) or path of an environment file (default: corridor)")
+def add_sim_options(p: argparse.ArgumentParser, cases_default: int = GPConfig.fitness_cases) -> None:
+    p.add_argument("--env", default=DEFAULT_ENV, metavar="ENV",
+                   help=f"environment id (corridor, large) or path of an environment file (default: {DEFAULT_ENV})")
     p.add_argument("--fitness-cases", type=positive_int, default=cases_default, metavar="N",
                    help=f"number of fitness cases: the first N start poses of the environment (default: {cases_default})")
-    p.add_argument("--fitness", choices=("sqrt", "cubed"), default="sqrt",
-                   help="raw fitness per case: sqrt = 1 - D(1 - sqrt(R_s)) (paper 4.2, default), "
-                        "cubed = 1 - D(1 - R_s)^3 (paper Fig. 6)")
+    p.add_argument("--fitness", choices=FITNESS_FUNCTIONS, default=GPConfig.fitness,
+                   help="raw fitness per case: sqrt = 1 - D(1 - sqrt(R_s)) (paper 4.2), "
+                        f"cubed = 1 - D(1 - R_s)^3 (paper Fig. 6) (default: {GPConfig.fitness})")
     p.add_argument("--effects", default="none", metavar="SPEC",
                    help="unmodelled effects to add to the simulator, e.g. 'specular:critical_deg=20;"
                         "latency:latency_s=0.3' (default: none, the nominal simulator)")

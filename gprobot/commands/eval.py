@@ -3,7 +3,11 @@ from __future__ import annotations
 
 import argparse
 
+from ..config import DEFAULT_ENV, GPConfig
 from . import common
+
+SHOWN_PROGRAM_CHARS = 200      # a longer program is cut in the text summary (--json has it whole)
+TITLE_PROGRAM_CHARS = 80       # ... and in the plot's title
 
 
 def register(p: argparse.ArgumentParser) -> None:
@@ -16,12 +20,13 @@ def register(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
 
 
-def evaluate(program_text: str, env: str = "corridor", cases: int = 3, fitness: str = "sqrt",
-             effects: str = "none", seed: int = 0):
+def evaluate(program_text: str, env: str = DEFAULT_ENV, cases: int = GPConfig.fitness_cases,
+             fitness: str = GPConfig.fitness, effects: str = "none", seed: int = 0):
     """Evaluate one program; returns (document, simulator, trajectories)."""
     from ..errors import UsageError
+    from ..fitness import adjusted, unbalanced_turning
+    from ..outcome import TIME_LIMIT
     from ..sim.effects import format_spec
-    from ..sim.fitness import unbalanced_turning
     from ..sim.simulator import Simulator
 
     prog = common.parse_program(program_text)
@@ -38,12 +43,12 @@ def evaluate(program_text: str, env: str = "corridor", cases: int = 3, fitness: 
         rs = float(unbalanced_turning(tr.survival_s, tr.rotation_sum_rad, w))
         per_case.append({"case": c, "start_pose": [float(v) for v in tr.start_pose],
                          "survival_s": round(tr.survival_s, 6), "R_s": rs, "raw": tr.raw,
-                         "reason": tr.reason, "survived": tr.reason == "time_limit",
+                         "reason": tr.reason, "survived": tr.reason == TIME_LIMIT,
                          "end_pose": [float(v) for v in tr.pose[-1]]})
     raw = sum(c["raw"] for c in per_case) / len(per_case)
     doc = {"program": prog.sexpr, "size": prog.size, "depth": prog.depth,
            "environment": world.name, "fitness_function": fitness, "effects": format_spec(sim.effects),
-           "time_limit_s": T, "raw_fitness": raw, "adjusted_fitness": 1.0 / (1.0 + raw),
+           "time_limit_s": T, "raw_fitness": raw, "adjusted_fitness": float(adjusted(raw)),
            "successful": all(c["survived"] for c in per_case), "cases": per_case}
     return doc, sim, trs
 
@@ -54,12 +59,13 @@ def run(args: argparse.Namespace) -> int:
     if args.plot:
         from .. import plot
         labels = [f"case {c['case']}: {c['survival_s']:.1f} s, {c['reason']}" for c in doc["cases"]]
-        fig = plot.paths_figure(sim.world, trs, f"{doc['program'][:80]}  raw {doc['raw_fitness']:.4f}", labels)
+        fig = plot.paths_figure(sim.world, trs, f"{doc['program'][:TITLE_PROGRAM_CHARS]}  raw {doc['raw_fitness']:.4f}",
+                                labels)
         doc["plot"] = str(plot.save(fig, args.plot))
     if args.json:
         common.print_json(doc)
         return 0
-    print(f"program   {doc['program'] if len(doc['program']) <= 200 else doc['program'][:197] + '...'}")
+    print(f"program   {common.shorten(doc['program'], SHOWN_PROGRAM_CHARS)}")
     print(f"          size {doc['size']}, depth {doc['depth']}")
     print(f"setting   {doc['environment']}, {len(doc['cases'])} fitness case(s), fitness {doc['fitness_function']}, "
           f"effects {doc['effects']}")

@@ -6,52 +6,65 @@ import sys
 import time
 from pathlib import Path
 
+from ..config import GPConfig, RobotConfig
 from . import common
 
-DEFAULT_SEED = 1
+DEFAULT_SEED = 1          # the seed of a run given none
+SHOWN_PROGRAM_CHARS = 300  # a longer best program is cut in the summary (best.sexpr has it whole)
 
 
 def register(p: argparse.ArgumentParser) -> None:
     p.description = ("Evolve a corridor-following controller with Koza-style tree GP. The defaults are "
-                     "the paper's simulated setup: the small corridor, 3 fitness cases, population 75, "
-                     "50 generations, fitness 1 - D(1 - sqrt(R_s)).")
+                     f"the paper's simulated setup: the small corridor, {GPConfig.fitness_cases} fitness cases, "
+                     f"population {GPConfig.population}, {GPConfig.generations} generations, "
+                     "fitness 1 - D(1 - sqrt(R_s)).")
     common.add_sim_options(p)
     p.add_argument("--population", type=common.positive_int, default=None, metavar="N",
-                   help="population size (default: 75, the paper's)")
+                   help=f"population size (default: {GPConfig.population}, the paper's)")
     p.add_argument("--generations", type=common.positive_int, default=None, metavar="N",
-                   help="number of generations (default: 50, the paper's)")
+                   help=f"number of generations (default: {GPConfig.generations}, the paper's)")
     p.add_argument("--elitism", type=int, default=None, metavar="K",
-                   help="copy the best K unchanged into each generation (default: 0, as the paper)")
+                   help=f"copy the best K unchanged into each generation (default: {GPConfig.elitism}, as the paper)")
     p.add_argument("--seed", type=common.seed_int, default=None,
                    help=f"one seed fixes the whole run (default: {DEFAULT_SEED})")
     p.add_argument("--out", metavar="DIR", help="run directory (default: runs/evolve-<time>-seed<seed>)")
     p.add_argument("--threads", type=common.positive_int, default=None, metavar="N",
                    help="worker threads for the simulator (default: all cores); never changes results")
+    p.add_argument("--robust", metavar="SPEC", default=None,
+                   help="evaluate every individual across a set of simulator configurations: "
+                        "grid:EFFECT:param=a|b|c;..., random:N:EFFECT:param=lo..hi;... or DIAGNOSIS.json[:N] "
+                        "(docs/robust.md)")
+    p.add_argument("--robust-rule", metavar="RULE", default=None,
+                   help="with --robust: aggregate the configurations' fitness by mean, worst or qP "
+                        "(default: q0.25: good in 3 of 4 configurations)")
     p.add_argument("--resume", metavar="DIR",
                    help="continue the run in DIR with the settings stored there (give no other settings)")
     p.add_argument("--robot", metavar="URL",
                    help="evaluate on a B21r (or the emulator) at this serial URL instead of the simulator")
     p.add_argument("--robot-time-limit", type=float, default=None, metavar="S",
-                   help="with --robot: length of a fitness case in seconds (default: 300, the paper's)")
+                   help=f"with --robot: length of a fitness case in seconds (default: {RobotConfig.time_limit_s:g}, "
+                        "the paper's)")
     p.add_argument("--robot-time-scale", type=float, default=None, metavar="X",
                    help="with --robot: the emulator's time scale (1 for a real robot)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 _SETTING_FLAGS = ("env", "fitness_cases", "fitness", "effects", "population", "generations", "elitism",
-                  "seed", "out", "robot", "robot_time_limit", "robot_time_scale")
+                  "seed", "out", "robot", "robot_time_limit", "robot_time_scale", "robust", "robust_rule")
 
 
-def _check_resume_alone(args, parser_defaults) -> None:
+def _check_resume_alone(args) -> None:
     from ..errors import UsageError
+    defaults = argparse.ArgumentParser()
+    register(defaults)
     given = [f"--{k.replace('_', '-')}" for k in _SETTING_FLAGS
-             if getattr(args, k) != parser_defaults.get(k)]
+             if getattr(args, k) != defaults.get_default(k)]
     if given:
         raise UsageError(f"--resume continues a run with its stored settings; do not also give {', '.join(given)}")
 
 
 def _settings_from(args) -> tuple:
-    from ..config import GPConfig
+    import dataclasses
     from ..sim.effects import format_spec, parse_spec
     from ..errors import UsageError
     cfg = GPConfig()
@@ -63,7 +76,6 @@ def _settings_from(args) -> tuple:
     if args.elitism is not None:
         overrides["elitism"] = args.elitism
     try:
-        import dataclasses
         cfg = dataclasses.replace(cfg, **overrides)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
@@ -76,6 +88,10 @@ def _settings_from(args) -> tuple:
     settings = {"env": args.env, "effects": format_spec(parse_spec(args.effects)), "robot": args.robot,
                 "robot_time_limit_s": args.robot_time_limit, "robot_time_scale": args.robot_time_scale}
     seed = DEFAULT_SEED if args.seed is None else args.seed
+    if args.robust is not None and args.robot:
+        raise UsageError("--robust evaluates in the simulator; it cannot go with --robot")
+    from .. import robust
+    settings.update(robust.cli_settings(args.robust, args.robust_rule, seed))
     return settings, cfg, seed
 
 
@@ -95,6 +111,9 @@ def _fitness_for(settings: dict, cfg, seed: int, threads, out_dir: Path):
         return make_robot_fitness(settings["robot"], out_dir, cfg.fitness_cases, settings["env"],
                                   fitness=cfg.fitness, **extra)
     world = common.load_world_or_fail(settings["env"])
+    if settings.get("robust"):
+        from .. import robust
+        return robust.fitness_from_settings(settings, world, cfg, seed, threads)
     try:
         return Simulator(world, cases=cfg.fitness_cases, effects=settings["effects"], fitness=cfg.fitness,
                          seed=seed, threads=threads)
@@ -108,8 +127,7 @@ def run(args: argparse.Namespace) -> int:
     from ..errors import UsageError
 
     if args.resume:
-        defaults = {"env": "corridor", "fitness_cases": 3, "fitness": "sqrt", "effects": "none"}
-        _check_resume_alone(args, defaults)
+        _check_resume_alone(args)
         out_dir = Path(args.resume)
         state = ckpt.load(out_dir / ckpt.FILENAME)
         cfg, seed, settings = state.config, state.seed, state.settings or {}
@@ -126,26 +144,21 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError(f"cannot create run directory {out_dir}: {exc.strerror or exc}") from None
     fitness = _fitness_for(settings, cfg, seed, args.threads, out_dir)
 
-    bar = None
-    if not args.no_progress:
-        from tqdm import tqdm
-        done = 0 if not args.resume else state.generation + 1
-        bar = tqdm(total=cfg.generations, initial=done, desc="generations", unit="gen", file=sys.stderr,
-                   dynamic_ncols=True, leave=True)
+    from tqdm import tqdm
+    bar = tqdm(total=cfg.generations, initial=state.generation + 1 if args.resume else 0, desc="generations",
+               unit="gen", file=sys.stderr, dynamic_ncols=True, leave=True, disable=args.no_progress)
 
     def progress(g, stats):
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(best_adj=f"{stats['best_so_far_adjusted']:.4f}",
-                            survival=f"{stats.get('mean_survival_s', float('nan')):.0f}s")
+        bar.update(1)
+        bar.set_postfix(best_adj=f"{stats['best_so_far_adjusted']:.4f}",
+                        survival=f"{stats.get('mean_survival_s', float('nan')):.0f}s")
 
     t0 = time.perf_counter()
     try:
         result = evolve.run(cfg, fitness, seed, out_dir, resume=bool(args.resume), progress=progress,
                             settings=None if args.resume else settings)
     finally:
-        if bar is not None:
-            bar.close()
+        bar.close()
         close = getattr(fitness, "close", None)     # the robot fitness holds a serial link
         if callable(close):
             close()
@@ -162,8 +175,11 @@ def _summary(result, cfg, settings, seed, out_dir: Path, wall_s: float) -> None:
     where = f"robot {settings['robot']}" if settings.get("robot") else f"simulator, {settings['env']}"
     print(f"gprobot evolve: {where}, {cfg.fitness_cases} case(s), fitness {cfg.fitness}, "
           f"population {cfg.population}, {result.generations} generations, seed {seed}, effects {settings.get('effects', 'none')}")
+    from .. import robust
+    if robust.summary_line(settings):
+        print(robust.summary_line(settings))
     prog = result.best_program
-    print(f"best      {prog if len(prog) <= 300 else prog[:297] + '...'}")
+    print(f"best      {common.shorten(prog, SHOWN_PROGRAM_CHARS)}")
     print(f"          found in generation {result.best_generation}; raw {result.best_raw:.6f}, "
           f"adjusted {result.best_adjusted:.6f}")
     if not settings.get("robot"):
