@@ -8,7 +8,8 @@ Any trip is latched: stop on both axes and ``MOT_BRAKE_SET`` go out at once,
 the stop is repeated every ``stop_repeat_s`` while latched, and nothing moves
 again until :meth:`Guard.arm` succeeds (which checks the data first).
 
-Trips (``Abort.reason`` uses the run-log reasons of ``spec/runlog.md``):
+Trips (``Abort.cause`` is the typed condition, :class:`~gprobot.b21.reasons.Cause`, on which the
+bridge decides; ``Abort.reason`` the run-log reason of ``spec/runlog.md`` that it maps to):
 
 ============================================  ==============
 condition                                     reason
@@ -26,8 +27,11 @@ SIGINT / SIGTERM / exit / operator stop       ``operator``
 
 Detection runs in two places: sonar and bumper reports are checked as each
 packet is decoded (in the link's reader thread), the time-based conditions
-by a watchdog thread every ``watchdog_tick_s``.  All deadlines are on a
-monotonic :class:`Clock` (optionally scaled for faster-than-real-time tests).
+by a watchdog thread every ``watchdog_tick_s`` (on a
+:class:`~gprobot.b21.lockstep.VirtualClock`: a task on that clock, no thread).
+All deadlines are on a monotonic :class:`Clock` (optionally scaled).  Freshness
+goes by the base's report timestamps in the unit measured at bring-up
+(:mod:`gprobot.b21.baseclock`).
 
 Reposition mode (paper 3.3: turn away from obstacles, move 15 cm) relaxes two
 checks, and only these: turning in place is allowed while a sonar reads
