@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from gprobot.errors import UsageError
-from gprobot.sim import effects as fx
+from gprobot.sim import effects
 from gprobot.sim import kernel
 from gprobot.sim.simulator import Simulator
 
@@ -13,44 +13,44 @@ PROG = "(IFLTE FR FL TL TR)"
 
 
 def test_nominal_is_the_library_with_every_effect_off():
-    assert np.array_equal(fx.pack(()), fx.NOMINAL)
-    assert fx.parse_spec("none") == () and fx.parse_spec("") == ()
+    assert np.array_equal(effects.pack(()), effects.NOMINAL)
+    assert effects.parse_spec("none") == () and effects.parse_spec("") == ()
 
 
 def test_spec_round_trip_and_composition():
-    e = fx.parse_spec("specular:critical_deg=20,multipath=1;latency:latency_s=0.3")
-    assert e == (fx.SpecularReflection(20.0, 1), fx.CommandLatency(0.3))
-    assert fx.parse_spec(fx.format_spec(e)) == e
-    p = fx.pack(e)
-    assert p[fx.SPECULAR_ANGLE] == pytest.approx(np.radians(20)) and p[fx.LATENCY] == 0.3
+    e = effects.parse_spec("specular:critical_deg=20,multipath=1;latency:latency_s=0.3")
+    assert e == (effects.SpecularReflection(20.0, 1), effects.CommandLatency(0.3))
+    assert effects.parse_spec(effects.format_spec(e)) == e
+    p = effects.pack(e)
+    assert p[effects.SPECULAR_ANGLE] == pytest.approx(np.radians(20)) and p[effects.LATENCY] == 0.3
 
 
 @pytest.mark.parametrize("bad", ["warp:x=1", "latency:delay=1", "latency:latency_s=abc", "latency:latency_s=9"])
 def test_bad_specs_are_usage_errors(bad):
     with pytest.raises(UsageError):
-        fx.parse_spec(bad)
+        effects.parse_spec(bad)
 
 
-@pytest.mark.parametrize("name", sorted(fx.EFFECTS))
+@pytest.mark.parametrize("name", sorted(effects.EFFECTS))
 def test_every_effect_has_a_part_and_a_range_that_is_enforced(name):
-    cls = fx.EFFECTS[name]
+    cls = effects.EFFECTS[name]
     assert cls.part in ("sensing", "actuation", "odometry")
     fields = [f.name for f in dataclasses.fields(cls)]
     assert fields and set(cls.ranges) == set(fields)          # every parameter has a range, no stray one
     for key, (lo, hi, _unit) in cls.ranges.items():
         assert lo < hi, key
         for value in (lo, hi):                                # both ends are accepted and round-trip
-            e = fx.parse_spec(f"{name}:{key}={value}")
-            assert fx.parse_spec(fx.format_spec(e)) == e and getattr(e[0], key) == value
+            e = effects.parse_spec(f"{name}:{key}={value}")
+            assert effects.parse_spec(effects.format_spec(e)) == e and getattr(e[0], key) == value
         for value in (lo - 1, hi + 1):                        # outside the range is bad input
             with pytest.raises(UsageError, match="outside its range"):
-                fx.parse_spec(f"{name}:{key}={value}")
+                effects.parse_spec(f"{name}:{key}={value}")
     # the default instance is on: it moves the parameter vector away from the nominal simulator
-    assert not np.array_equal(fx.pack((cls(),)), fx.NOMINAL)
+    assert not np.array_equal(effects.pack((cls(),)), effects.NOMINAL)
 
 
 def test_crosstalk_is_the_one_effect_left_out_of_the_library():
-    assert set(fx.EFFECTS) - set(fx.LIBRARY) == {"crosstalk"} and len(fx.LIBRARY) == 10
+    assert set(effects.EFFECTS) - set(effects.LIBRARY) == {"crosstalk"} and len(effects.LIBRARY) == 10
 
 
 @pytest.mark.parametrize("spec, changes", [
@@ -83,7 +83,7 @@ def test_ring_readings_are_stale_copies():
     # with a 1 s ring at 10 Hz, each sonar refreshes once in ten periods
     same = (np.diff(t.sonar, axis=0) == 0).mean()
     assert same > 0.85
-    assert kernel.latency_steps(fx.pack(fx.parse_spec("latency:latency_s=0.3")), 0.1) == 3
+    assert kernel.latency_steps(effects.pack(effects.parse_spec("latency:latency_s=0.3")), 0.1) == 3
 
 
 def _short():

@@ -301,12 +301,12 @@ from gprobot import evolve
 from gprobot.config import GPConfig, RobotConfig
 from gprobot.sim import effects
 from gprobot.sim.simulator import Simulator
-fx = (effects.RangeNoise(sigma_m=0.05, rel=0.02), effects.Crosstalk(p=0.2))
+noise = (effects.RangeNoise(sigma_m=0.05, rel=0.02), effects.Crosstalk(p=0.2))
 cfg = GPConfig(population=12, generations=2, tournament_size=3)
 out = {}
 for threads in (1, 2):
     del asked[:]
-    sim = Simulator("corridor", cases=2, effects=fx, seed=9, threads=threads, robot=RobotConfig(time_limit_s=30.0))
+    sim = Simulator("corridor", cases=2, effects=noise, seed=9, threads=threads, robot=RobotConfig(time_limit_s=30.0))
     res = evolve.run(cfg, sim, seed=4)
     out[threads] = {"history": res.history, "asked": sorted(set(asked))}
 json.dump(out, sys.stdout)
