@@ -58,13 +58,10 @@ def make_rng(seed: int) -> np.random.Generator:
 
 
 # --- measuring: the compiled passes of tree.py (unchecked: children of valid trees are valid) --
-def _spans_kernel(codes: np.ndarray) -> np.ndarray:
+def _spans(codes: np.ndarray) -> np.ndarray:
     out = np.empty(len(codes), np.int32)
     tree.spans_kernel(codes, np.array([0, len(codes)], np.int64), out)
     return out
-
-
-_node_depths_kernel = tree.node_depths_kernel
 
 
 @numba.njit(cache=True)
@@ -210,7 +207,7 @@ def crossover(rng: np.random.Generator, parent1: np.ndarray, parent2: np.ndarray
 def _crossover(rng, parent1, parent2, max_depth, p_internal):
     a = np.ascontiguousarray(parent1, dtype=np.uint8)
     b = np.ascontiguousarray(parent2, dtype=np.uint8)
-    sa, sb = _spans_kernel(a), _spans_kernel(b)
+    sa, sb = _spans(a), _spans(b)
     i = _pick_point(rng, a, p_internal)
     j = _pick_point(rng, b, p_internal)
     c1 = _splice(a, sa, i, b[j:j + sb[j]])
@@ -233,8 +230,8 @@ def mutation(rng: np.random.Generator, parent: np.ndarray, max_depth: int = GPCo
     (Koza 1992 6.5.1) and the subtree may be a lone terminal (ECJ's GROW).
     """
     a = np.ascontiguousarray(parent, dtype=np.uint8)
-    sa = _spans_kernel(a)
-    nd = _node_depths_kernel(a)
+    sa = _spans(a)
+    nd = tree.node_depths_kernel(a)
     i = int(rng.integers(len(a)))
     limit = max(0, min(int(mutation_max_depth), int(max_depth) - int(nd[i])))
     sub = grow(rng, limit, root_function=False)
