@@ -86,7 +86,8 @@ class Emulator:
                  clock: Clock | None = None, time_scale: float = 1.0, transport: str = "pty",
                  tcp_port: int = 0, faults: Sequence[Fault] = (), failsafe_s: float = 0.5,
                  thresholds: GuardThresholds = GuardThresholds(), audit_slack_s: float = 0.05,
-                 clock_unit_s: float = 1e-6, clock_speed: float = 1.0, clock_start: int | None = None):
+                 clock_unit_s: float = 1e-6, clock_speed: float = 1.0, clock_start: int | None = None,
+                 sonar_jitter_raw: int = 0):
         from ..sim.robot import SimRobot  # the simulator is the physics
         from ..sim.world import load_world
         if transport not in ("pty", "tcp", "lockstep"):
@@ -116,6 +117,11 @@ class Emulator:
         self.clock_speed = float(clock_speed)
         self.clock_start = int(self.rng.integers(0, 2 ** 32)) if clock_start is None else int(clock_start)
         self._clock_shift_s = 0.0              # accumulated backwards jumps (clock_backwards faults)
+        # +-this many raw units (0.68 mm each) of transducer jitter per reading: a real Polaroid's
+        # readings are never exactly the same sweep after sweep; the nominal simulator's can be
+        # (driving parallel to a wall), which a frozen-sonar guard cannot tell from a frozen base
+        self.sonar_jitter_raw = int(sonar_jitter_raw)
+        self._jitter_rng = np.random.default_rng([int(seed), 0x50AA])
         self._task = None
         self.scripted = list(faults)
         self.records: list[FaultRecord] = []
@@ -500,6 +506,9 @@ class Emulator:
     def _sonar_raw(self) -> np.ndarray:
         r = self._sonar_now - self.robot.sonar_offset_m
         raw = np.round(np.clip(r, 0.0, None) * rflex.SONAR_UNITS_PER_M).astype(np.int64)
+        if self.sonar_jitter_raw > 0:
+            j = self.sonar_jitter_raw
+            raw = np.maximum(raw + self._jitter_rng.integers(-j, j + 1, raw.shape), 0)
         raw[self._sonar_now >= self.robot.sonar_limit_m - 1e-9] = rflex.SONAR_NO_ECHO_RAW
         return raw
 

@@ -56,6 +56,7 @@ from .bridge import Bridge
 from .guards import Clock, GuardThresholds
 
 JOURNAL = "robot_journal.jsonl"
+MAX_EMULATED_ATTEMPTS = 20      # an emulated evaluation is deterministic: a stop that repeats is not a fault
 
 
 class Journal:
@@ -159,7 +160,8 @@ def make_robot_fitness(port_url: str, out_dir, cases: int = 2, env_name: str = "
         unit = spec.clock_unit_s
         emu = Emulator(world, start_pose=pose, robot=robot, effects=spec.effects or (),
                        seed=int(np.random.default_rng(key).integers(2 ** 31)), transport="lockstep",
-                       faults=faults, thresholds=thresholds, clock_unit_s=unit, clock_speed=spec.clock_speed)
+                       faults=faults, thresholds=thresholds, clock_unit_s=unit, clock_speed=spec.clock_speed,
+                       sonar_jitter_raw=1)   # else driving along a wall can repeat all 24 readings exactly
         url = emu.start()
         try:
             with Bridge(url, robot=robot, thresholds=thresholds, start_pose=pose) as b:
@@ -191,6 +193,10 @@ def make_robot_fitness(port_url: str, out_dir, cases: int = 2, env_name: str = "
                 e = journal.get(generation, i, c, sexpr)
                 if e is None:
                     path, attempt = log_path(generation, i, c)
+                    if emulated and attempt >= MAX_EMULATED_ATTEMPTS:
+                        raise UsageError(f"generation {generation} individual {i} case {c} stopped {attempt} times "
+                                         "on the emulated base, where an evaluation is deterministic: its stop "
+                                         f"is no random fault (see {path.with_suffix('.unfinished-1')})")
                     if emulated:
                         r = emulated_case(sexpr, generation, i, c, path, attempt)
                     else:
