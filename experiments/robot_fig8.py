@@ -88,7 +88,8 @@ def main(argv=None) -> int:
         pose = np.asarray(world.start_poses[k % len(world.start_poses)], dtype=float) + \
             rng.uniform(-1, 1, 3) * np.array([args.placement, args.placement, 2 * args.placement])
         emu = Emulator(world, start_pose=pose, clock=clock, seed=args.seed + k, effects=effects,
-                       transport="pty" if args.realtime else "lockstep", clock_unit_s=unit)
+                       transport="pty" if args.realtime else "lockstep", clock_unit_s=unit,
+                       sonar_jitter_raw=1)             # the emulated evolution's base (docs/robot.md, limits)
         url = emu.start()
         try:
             with Bridge(url, start_pose=pose, clock=clock) as br:
