@@ -8,6 +8,7 @@ import pytest
 
 from gprobot import cli, runlog
 from gprobot.gap import diagnosis, recorder, replay, truth
+from gprobot.sim import effects as fx_mod
 
 PROGS = ["(IFLTE FR FL TL TR)",
          "(IFLTE FM MSD (IFLTE FR FL TL TR) (IFLTE BR EDG TR (IFLTE FR EDG TL RHALT)))"]
@@ -65,7 +66,7 @@ def test_null_pseudo_reality_has_no_residual(tmp):
     d = _record(tmp, "null_odo", "none", tracker=None)
     ls = replay.load_logs([d])
     assert ls.pose_source == "odometry"
-    f0 = replay.fx_vector(())
+    f0 = fx_mod.pack(())
     assert np.count_nonzero(replay.decision_residual(ls)) == 0          # decision: exactly zero
     assert np.abs(ls.sonar - replay.predict_sonar(ls, f0)).max() < 1e-4  # sensing: log rounding only
     assert np.nanmax(np.abs(replay.motion_residual(ls, f0))) < 1e-5     # actuation

@@ -15,12 +15,18 @@ def register(parser: argparse.ArgumentParser) -> None:
                         help="write report.md, diagnosis.json and figures into DIR")
     parser.add_argument("--fitness", choices=("sqrt", "cubed"), default="sqrt", help="raw fitness per case")
     parser.add_argument("--seed", type=seed_int, default=0, help="seed of the bootstrap and the noise floor")
+    parser.add_argument("--tolerance", action="append", default=[], metavar="KEY=VALUE",
+                        help="override one materiality tolerance (repeatable), e.g. decision_flip_share=0.05 "
+                             "or turn_gain=0.05; the keys and defaults are gprobot.gap.tolerance.Tolerances "
+                             "(docs/gap.md)")
 
 
 def run(args) -> int:
-    from ..gap import diagnosis, report
+    from ..gap import diagnosis, report, tolerance
     from .common import print_json
-    d = diagnosis.diagnose(args.logs, env=args.env, fitness=args.fitness, seed=args.seed, progress=not args.json)
+    tol = tolerance.parse_overrides(args.tolerance)
+    d = diagnosis.diagnose(args.logs, env=args.env, fitness=args.fitness, seed=args.seed, progress=not args.json,
+                           tolerances=tol)
     if args.report:
         path = report.write(d, args.report)
         if not args.json:

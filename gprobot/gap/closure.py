@@ -11,6 +11,7 @@ from __future__ import annotations
 from typing import Sequence
 
 import numpy as np
+from scipy import stats
 
 from ..sim import effects as fx_mod
 from . import replay
@@ -19,21 +20,15 @@ from . import replay
 def spearman(a, b) -> float | None:
     """Spearman rank correlation (average ranks for ties); None when undefined."""
     a, b = np.asarray(a, float), np.asarray(b, float)
-    if len(a) < 3:
+    if len(a) < 3 or np.all(a == a[0]) or np.all(b == b[0]):
         return None
+    return float(stats.spearmanr(a, b).statistic)
 
-    def rank(x):
-        order = np.argsort(x, kind="mergesort")
-        r = np.empty(len(x))
-        r[order] = np.arange(len(x))
-        for v in np.unique(x):
-            m = x == v
-            r[m] = r[m].mean()
-        return r
-    ra, rb = rank(a), rank(b)
-    if ra.std() == 0 or rb.std() == 0:
-        return None
-    return float(np.corrcoef(ra, rb)[0, 1])
+
+#: seeds of :func:`transfer`'s test runs (choice: fixed, so that every transfer test of
+#: every pseudo-reality uses the same start poses and noise draws)
+TEST_POSE_SEED = 12345
+TEST_NOISE_SEED = 777
 
 
 def _beh_summary(b: replay.Behaviour) -> dict:
@@ -102,12 +97,16 @@ def _rms(x) -> float:
 
 def transfer(world, reality: Sequence[fx_mod.Effect], corrected: Sequence[fx_mod.Effect], seeds: Sequence[int],
              population: int = 40, generations: int = 8, cases: int = 3, test_runs: int = 10,
-             time_limit_s: float = 300.0) -> dict:
+             time_limit_s: float = 300.0, test_pose_seed: int = TEST_POSE_SEED,
+             test_noise_seed: int = TEST_NOISE_SEED) -> dict:
     """Evolve in the nominal and in the corrected simulator; test the best of each in ``reality``.
 
     Returns, per simulator, the survivals (s) of each best controller over
     ``test_runs`` start poses in the reality and how many survived the full time
-    (the paper's "8 of 10").
+    (the paper's "8 of 10").  ``test_pose_seed`` draws the test start poses
+    (:func:`recorder.start_poses`), ``test_noise_seed`` the reality's random
+    effects during the tests; both are fixed so that every call tests on the
+    same starts, whatever the GP seeds.
     """
     from ..config import GPConfig, RobotConfig
     from ..evolve import run
@@ -115,8 +114,8 @@ def transfer(world, reality: Sequence[fx_mod.Effect], corrected: Sequence[fx_mod
     from ..tree import Population
     from .recorder import start_poses
     robot = RobotConfig(time_limit_s=time_limit_s)
-    tests = start_poses(world, test_runs, 12345, robot.radius_m)
-    test_sim = Simulator(world, cases=tests, robot=robot, effects=tuple(reality), seed=777)
+    tests = start_poses(world, test_runs, test_pose_seed, robot.radius_m)
+    test_sim = Simulator(world, cases=tests, robot=robot, effects=tuple(reality), seed=test_noise_seed)
     out = {}
     for label, fxs in (("nominal", ()), ("corrected", tuple(corrected))):
         runs = []

@@ -38,9 +38,12 @@ from typing import Sequence
 
 import numba
 import numpy as np
+from scipy import ndimage, stats
 
 from ..sim import effects as fx_mod
 from . import replay
+from .tolerance import DEFAULT as DEFAULT_TOLERANCES
+from .tolerance import Tolerances
 
 PI_OUT = 1e-3          # share of readings / steps allowed to be anywhere (mixture)
 EXPLAINED = 0.80       # share of a part's gap an explanation must remove
@@ -200,19 +203,19 @@ class FloorDensity:
 
 
 def _convolve(m: np.ndarray, sd: float, h: float) -> np.ndarray:
+    """``m`` smoothed by a Gaussian of spread ``sd`` (m) on bins of width ``h``, zero outside."""
     if sd <= 0:
         return m
     half = int(min(math.ceil(4 * sd / h), len(m) - 1))
-    k = np.exp(-0.5 * (np.arange(-half, half + 1) * h / sd) ** 2)
-    k /= k.sum()
-    return np.convolve(m, k, mode="full")[half:half + len(m)]
+    return ndimage.gaussian_filter1d(m, sd / h, mode="constant", cval=0.0, radius=half)
 
 
 def robust_sigma(x: np.ndarray) -> float:
+    """The normal-consistent spread 1.4826 MAD of the finite values (0 when there are none)."""
     x = x[np.isfinite(x)]
     if len(x) == 0:
         return 0.0
-    return float(1.4826 * np.median(np.abs(x - np.median(x))))
+    return float(stats.median_abs_deviation(x, scale=1.0 / 1.4826))
 
 
 # --- candidates -----------------------------------------------------------------
@@ -303,6 +306,10 @@ class PartData:
         """The same at the fitted values (sensing: with a floor specific to the model)."""
         return self.evaluate(effects)
 
+    def variants(self, name: str, context=(), train=None) -> list:
+        """Fits of effect ``name`` in a form read from the logs rather than the library's."""
+        return []
+
 
 def ring_period_hint(ls: replay.LogSet) -> float | None:
     """The ring period read off the logs: a sonar that did not fire repeats its last
@@ -342,8 +349,11 @@ class SensingData(PartData):
     part = "sensing"
 
     def __init__(self, ls: replay.LogSet, rows: np.ndarray, floor: FloorDensity,
-                 pert: np.ndarray | None = None):
+                 pert: np.ndarray | None = None, schedule: dict | None = None):
+        """``schedule``: the ring schedule read off the logs (:func:`replay.ring_schedule`);
+        when observed, ring timing is also fitted in that form."""
         super().__init__(ls)
+        self.schedule = schedule if schedule and schedule.get("observed") else None
         self.pert = pert               # the perturbed poses the floor was built from
         self.rows = rows
         self.L = np.ascontiguousarray(ls.sonar[rows])
@@ -380,6 +390,79 @@ class SensingData(PartData):
         fx = fx_mod.pack(effects)
         S = self.predict(fx)
         return self.evaluate_prediction(S, fx[fx_mod.NOISE_ABS], fx[fx_mod.NOISE_REL])
+
+    def variants(self, name, context=(), train=None):
+        """Ring timing with the firing schedule the logs show (which sonars fire together,
+        in what order): every reading is the simulated one at the step where the logged
+        reading last changed, taken at the pose of its group's firing (groups fire one
+        every ``group_interval_s``; the phase is fitted on ``train``)."""
+        if name != "ring":
+            return []
+        f = fx_mod.pack(tuple(context))
+        f[fx_mod.RING_PERIOD] = 0.0
+        if self.schedule is None:
+            return self._stale_variant(f, train)
+        sc = self.schedule
+        gi = float(sc["group_interval_s"])
+        train = list(range(self.n_logs)) if train is None else list(train)
+        every = np.arange(len(self.ls.steps))
+        best, best_nll = None, np.inf
+        for t0 in [None] + list(np.arange(8) * gi / 8):
+            P = self.ls.poses if t0 is None else replay.fire_poses(self.ls, gi, float(t0))
+            base = replay.predict_sonar_at(self.ls, f, every, P)
+            S = replay.gather_observed(self.ls, base)[self.rows]
+            ev = self.evaluate_prediction(S, f[fx_mod.NOISE_ABS], f[fx_mod.NOISE_REL])
+            nll = float(ev[0, train].sum())
+            if nll < best_nll:
+                best, best_nll = (t0, ev, S), nll
+        t0, ev, S_best = best
+        eff = fx_mod.EFFECTS["ring"](period_s=float(min(max(sc["cycle_s"], 0.1), 2.0)))
+        vals = {"period_s": round(float(sc["cycle_s"]), 6), "groups": int(sc["n_groups"]),
+                "group_interval_s": round(gi, 6)}
+        unc = {"period_s": 0.5 * self.ls.robot.control_period_s, "groups": 0.0, "group_interval_s": 0.0}
+        fit = Fit(("ring",), self.part, (eff,), {"ring": vals}, {"ring": unc}, ev, [], [])
+        fit.prediction = S_best
+        fit.form = {"schedule": "read from the logs", "groups_in_firing_order": sc["groups_in_firing_order"],
+                    "sensed_at": "the step's pose" if t0 is None else f"the group's firing, phase {t0:.3f} s"}
+        return [fit]
+
+    def _stale_variant(self, f, train) -> list:
+        """Sonars read whole control periods late: each sonar's reading is the simulated one
+        at the pose ``lag`` steps back (0, 1 or 2, fitted per sonar on ``train``), as when a
+        base fires its sonar groups out of step with the control loop and some groups'
+        echoes were taken before the latest motion."""
+        train = list(range(self.n_logs)) if train is None else list(train)
+        ls = self.ls
+        base = replay.predict_sonar(ls, f)
+        trows = ls.rows(train)
+        maxr = ls.robot.sonar_limit_m
+        lags = np.zeros(base.shape[1], dtype=np.int64)
+        cost = []
+        for lag in (0, 1, 2):
+            S = replay.lagged(ls, base, np.full(base.shape[1], lag))
+            both = (ls.sonar[trows] >= maxr - 1e-6) & (S[trows] >= maxr - 1e-6)
+            cost.append(np.abs(np.where(both, 0.0, ls.sonar[trows] - S[trows])).sum(axis=0))
+        cost = np.array(cost)
+        lags = np.argmin(cost, axis=0)
+        better = cost[0] - cost[lags, np.arange(len(lags))]
+        lags[better < 0.2 * cost[0]] = 0           # a lag must remove a fifth of the sonar's misfit
+        if not lags.any():
+            return []
+        S = replay.lagged(ls, base, lags)[self.rows]
+        ev = self.evaluate_prediction(S, f[fx_mod.NOISE_ABS], f[fx_mod.NOISE_REL])
+        dt = ls.robot.control_period_s
+        eff = fx_mod.EFFECTS["ring"](period_s=float(dt * (1 + lags.max())))
+        vals = {"period_s": round(float(dt * (1 + lags.max())), 6), "late_sonars": int((lags > 0).sum()),
+                "max_lag_periods": int(lags.max())}
+        unc = {"period_s": 0.5 * dt, "late_sonars": 0.0, "max_lag_periods": 0.0}
+        fit = Fit(("ring",), self.part, (eff,), {"ring": vals}, {"ring": unc}, ev, [], [])
+        fit.prediction = S
+        fit.form = {"schedule": "per-sonar lag read from the logs",
+                    "late_by_periods": {str(i + 1): int(v) for i, v in enumerate(lags) if v},
+                    "note": "these sonars' readings were taken whole control periods before the logged pose: "
+                            "the base fires its sonar groups out of step with the control loop; the library's "
+                            "ring period is only the nearest form"}
+        return [fit]
 
     def recheck(self, effects):
         """Pose noise near a model's own discontinuities (a critical angle, a blind range)
@@ -452,6 +535,16 @@ class OdometryData(PartData):
                             np.array([1.0, 1.0, math.pi]), PI_OUT)
         return np.stack([o, e, 0.5 * c, c])
 
+    def evaluate_per_log(self, values: np.ndarray) -> np.ndarray:
+        """As :meth:`evaluate`, with log j's odometry de-scaled by its own ``values[j]``."""
+        res = np.full((len(self.ls.steps), 3), np.nan)
+        for j in range(self.n_logs):
+            a, b = self.ls.starts[j], self.ls.starts[j + 1]
+            r = replay.odometry_residual(self.ls, values[j, 0], values[j, 1])
+            res[a:b] = r[a:b]
+        o, e, c = gauss_nll(res, self.ls.log_of, self.n_logs, self.sig, np.array([1.0, 1.0, math.pi]), PI_OUT)
+        return np.stack([o, e, 0.5 * c, c])
+
 
 # --- fitting ------------------------------------------------------------------------
 @dataclass
@@ -469,6 +562,10 @@ class Fit:
     share_heldout: float = 0.0
     share_train: float = 0.0
     nll_gain_heldout: float = 0.0
+    form: dict | None = None       # the effect's form where it was read from the logs
+    prediction: np.ndarray | None = None   # its readings on the fit rows, where no library effect gives them
+    nominal: bool = False          # every fitted magnitude within its nominal band: not an effect
+    residual: dict | None = None   # what the fit leaves, in the controller's terms (if measured)
 
     def nll(self, js) -> float:
         return float(self.ev[0, list(js)].sum())
@@ -483,7 +580,8 @@ class Fit:
                 "share_explained_train": round(self.share_train, 4),
                 "nll_gain_heldout_nats": round(self.nll_gain_heldout, 3),
                 "heldout_excess_nats": round(self.excess(self.held), 3),
-                "train_excess_nats": round(self.excess(self.train), 3)}
+                "train_excess_nats": round(self.excess(self.train), 3),
+                "within_nominal_tolerance": self.nominal, "residual": self.residual, "form": self.form}
 
 
 def excess(ev: np.ndarray, js: Sequence[int]) -> float:
@@ -491,7 +589,7 @@ def excess(ev: np.ndarray, js: Sequence[int]) -> float:
     return float(ev[0, js].sum() - ev[1, js].sum())
 
 
-def _grid_points(cand: Candidate, grids: Sequence[Sequence[float]]) -> tuple:
+def _grid_points(grids: Sequence[Sequence[float]]) -> tuple:
     mesh = np.meshgrid(*[np.asarray(g, dtype=float) for g in grids], indexing="ij")
     return [tuple(m.flat[i] for m in mesh) for i in range(mesh[0].size)], mesh[0].shape
 
@@ -511,7 +609,7 @@ def fit_candidate(data: PartData, cand: Candidate, train: Sequence[int], held: S
     train, held = list(train), list(held)
 
     def losses(grids):
-        pts, shape = _grid_points(cand, grids)
+        pts, shape = _grid_points(grids)
         per_log = np.full((len(pts), data.n_logs), np.inf)
         for g, v in enumerate(pts):
             if _valid(cand, v):
@@ -559,7 +657,13 @@ def fit_candidate(data: PartData, cand: Candidate, train: Sequence[int], held: S
         eff = cand.effect(pts[int(np.argmin(per_log[:, train].sum(axis=1)))])
         values = {p: float(getattr(eff, p)) for p in cand.params}
     ev = data.recheck(tuple(context) + (eff,))
-    return Fit((cand.name,), data.part, (eff,), {cand.name: values}, {cand.name: unc}, ev, train, held)
+    out = Fit((cand.name,), data.part, (eff,), {cand.name: values}, {cand.name: unc}, ev, train, held)
+    for var in data.variants(cand.name, context, train):
+        # a form of the effect read from the logs (e.g. the ring's own firing schedule)
+        if var.nll(train) < out.nll(train):
+            var.train, var.held = train, held
+            out = var
+    return out
 
 
 def _interp_min(pts, tot, cand, shape):
@@ -608,8 +712,11 @@ class PartGap:
     has_gap: bool = False
     fits: list = field(default_factory=list)
     explanation: Fit | None = None
-    status: str = "none"            # none | identified | ambiguous | unexplained
+    status: str = "none"            # none | identified | ambiguous | unexplained | nuisance
     tied: list = field(default_factory=list)
+    significant: bool = False       # the misfit is statistically clear
+    material: dict | None = None    # the nominal misfit in the controller's terms, and whether it matters
+    residual: dict | None = None    # what remains after the best explanation (baseline mismatch)
 
     def gap(self, js) -> float:
         return excess(self.ev0, js) - float(self.floor[list(js)].sum())
@@ -635,6 +742,8 @@ class PartGap:
 
     def to_json(self) -> dict:
         return {"part": self.part, "has_gap": self.has_gap, "status": self.status,
+                "statistically_clear": self.significant, "material": self.material,
+                "residual_after_explanation": self.residual,
                 "gap_nats": round(self.gap(self.all), 3),
                 "gap_nats_per_item": self.gap(self.all) / max(self.items, 1.0),
                 "gap_z": self.gap(self.all) / math.sqrt(max(float(self.ev0[2].sum()), 1e-12)),
@@ -652,19 +761,56 @@ def significant(part: str, gap: float, var: float, items: float) -> bool:
     return gap / items > GAP_PER_ITEM[part] and gap > GAP_Z[part] * math.sqrt(max(var, 1e-12))
 
 
-def detect(pg: PartGap) -> PartGap:
-    pg.has_gap = significant(pg.part, pg.gap(pg.all), float(pg.ev0[2].sum()), pg.items)
+def detect(pg: PartGap, material: dict | None = None) -> PartGap:
+    """A part shows a gap when its misfit is statistically clear AND material.
+
+    ``material`` (None: material whenever clear) is the nominal misfit measured in
+    the controller's terms, with ``"material": bool`` (see :mod:`gprobot.gap.tolerance`).
+    """
+    pg.significant = significant(pg.part, pg.gap(pg.all), float(pg.ev0[2].sum()), pg.items)
+    pg.material = material
+    pg.has_gap = pg.significant and (material is None or bool(material.get("material")))
     return pg
 
 
-def explain_part(pg: PartGap, data: PartData, candidates: Sequence[str], rng=None, progress=None) -> PartGap:
-    """Fit the part's candidates, rank them by held-out likelihood, search pairs if needed."""
+#: an explanation that removes this share of every material term of the nominal misfit
+#: (in the controller's terms) explains the part even where what it leaves is still above
+#: the tolerance: the rest is the baseline mismatch, or the effect's form differs a little
+#: from the library's (a soft specular loss against a hard cut)
+MATERIAL_REMOVED = 0.75
+
+
+def removes_material(nominal: dict | None, left: dict) -> bool:
+    """What a fit ``left`` is immaterial, or it removed :data:`MATERIAL_REMOVED` of the
+    ``nominal`` misfit above the tolerances (each term in units of its tolerance)."""
+    if not left["material"]:
+        return True
+    if not nominal:
+        return False
+
+    def above(d):
+        return sum(max(d.get(k, 0.0) / t - 1.0, 0.0) for k, t in left.get("terms", {}).items() if t > 0)
+    a0 = above(nominal)
+    return a0 > 0 and above(left) <= (1.0 - MATERIAL_REMOVED) * a0
+
+
+def explain_part(pg: PartGap, data: PartData, candidates: Sequence[str], rng=None, progress=None,
+                 tol: Tolerances = DEFAULT_TOLERANCES, residual=None) -> PartGap:
+    """Fit the part's candidates, rank them by held-out likelihood, search pairs if needed.
+
+    A fit whose every magnitude lies within its nominal band (``tol``) is not an
+    effect.  A fit *explains* the part when it gains on held-out runs and either
+    removes ``EXPLAINED`` of the gap or leaves a misfit that is not material:
+    ``residual(effects) -> dict`` with ``"material": bool`` measures what a fit
+    leaves in the controller's terms (None: the share rule alone).  What the
+    best explanation leaves is kept in ``pg.residual``: the baseline mismatch.
+    """
     train, held = pg.train, pg.held
     nom_h = float(pg.ev0[0, held].sum())
     fits = []
     for name in candidates:
         f = fit_candidate(data, CANDIDATES[name], train, held, rng=rng)
-        _score(pg, f, nom_h)
+        _score(pg, f, nom_h, tol)
         fits.append(f)
         if progress:
             progress(1)
@@ -673,47 +819,99 @@ def explain_part(pg: PartGap, data: PartData, candidates: Sequence[str], rng=Non
     if not pg.has_gap or not fits:
         pg.status = "none"
         return pg
-    best = fits[0]
-    if _explains(pg, best):
+    real = [f for f in fits if not f.nominal]
+
+    def left(f):
+        if f.residual is None and residual is not None:
+            f.residual = residual(f.effects, f.prediction)
+        return f.residual
+
+    def explains(f):
+        if not (f.nll_gain_heldout > 0):
+            return False
+        if f.share_heldout >= EXPLAINED:
+            return True
+        return residual is not None and removes_material(pg.material, left(f))
+
+    if real and explains(real[0]):
+        best = real[0]
         pg.explanation = best
         gain = nom_h - best.nll(held)
-        pg.tied = [f for f in fits[1:] if _explains(pg, f) and f.nll(held) - best.nll(held) < TIE * gain]
+        pg.tied = [f for f in real[1:] if f.nll(held) - best.nll(held) < TIE * gain and explains(f)]
         pg.status = "ambiguous" if pg.tied else "identified"
         if not pg.tied:
             # a second effect hiding under the first: forward selection on held-out runs
-            for other in [f for f in fits[1:3] if f.nll_gain_heldout > PAIR_MIN_SHARE * gain]:
+            for other in [f for f in real[1:3] if f.nll_gain_heldout > PAIR_MIN_SHARE * gain]:
                 p = fit_pair(data, best, other, train, held, rng=rng)
-                _score(pg, p, nom_h)
+                _score(pg, p, nom_h, tol)
                 pg.fits.append(p)
-                if best.nll(held) - p.nll(held) > max(PAIR_MIN_NATS, PAIR_MIN_SHARE * gain) \
+                if not p.nominal and best.nll(held) - p.nll(held) > max(PAIR_MIN_NATS, PAIR_MIN_SHARE * gain) \
                         and p.nll(train) < best.nll(train) and (pg.explanation is best or
-                                                                 p.nll(held) < pg.explanation.nll(held)):
+                                                                 p.nll(held) < pg.explanation.nll(held)) \
+                        and not any(tol.is_nominal(e) for e in p.effects):
                     pg.explanation = p
+        pg.residual = left(pg.explanation)
         return pg
     pairs = []
-    top = fits[:3]
+    top = real[:3]
     for i in range(len(top)):
         for j in range(i + 1, len(top)):
             p = fit_pair(data, top[i], top[j], train, held, rng=rng)
-            _score(pg, p, nom_h)
-            pairs.append(p)
+            _score(pg, p, nom_h, tol)
+            if not any(tol.is_nominal(e) for e in p.effects):
+                pairs.append(p)
     pairs.sort(key=lambda f: f.nll(held))
     pg.fits = fits + pairs
-    if pairs and _explains(pg, pairs[0]) and pairs[0].nll(held) < best.nll(held):
+    if pairs and (not real or pairs[0].nll(held) < real[0].nll(held)) and explains(pairs[0]):
         pg.explanation = pairs[0]
         pg.status = "identified"
+        pg.residual = left(pg.explanation)
         return pg
-    pg.explanation = min([best] + pairs, key=lambda f: f.nll(held))
+    cands = real[:1] + pairs
+    pg.explanation = min(cands, key=lambda f: f.nll(held)) if cands else None
     pg.status = "unexplained"
+    pg.residual = left(pg.explanation) if pg.explanation is not None else None
     return pg
 
 
-def _score(pg: PartGap, f: Fit, nom_h: float) -> None:
+def _score(pg: PartGap, f: Fit, nom_h: float, tol: Tolerances = DEFAULT_TOLERANCES) -> None:
     f.share_heldout = pg.share(f, pg.held)
     f.share_train = pg.share(f, pg.train)
     f.nll_gain_heldout = nom_h - f.nll(pg.held)
+    f.nominal = f.form is None and all(tol.is_nominal(e) for e in f.effects)
 
 
-def _explains(pg: PartGap, f: Fit) -> bool:
-    """Removes enough of the gap on held-out runs AND leaves no significant misfit."""
-    return f.share_heldout >= EXPLAINED and f.nll_gain_heldout > 0
+def fit_odometry_per_run(data: "OdometryData", around: Sequence[float] = (0.0, 0.0), half: float = 0.06,
+                         n: int = 49) -> dict:
+    """Odometry scale errors (distance, heading) fitted per run: a nuisance of the poses.
+
+    Real odometry drifts differently from run to run (tyre wear, a recalibration),
+    so one scale for every run can leave a misfit that matters for nothing the
+    controller does.  Each run gets its own pair, by one coordinate sweep per
+    parameter (``n`` values over +-``half`` around ``around``, parabolic refinement),
+    evaluated for every run at once.  Returns the per-run values and their spread.
+    """
+    odo = CANDIDATES["odometry"]
+    vals = np.tile(np.asarray(around, dtype=float), (data.n_logs, 1))
+    for q in range(2):
+        lo, hi = fx_mod.EFFECTS["odometry"].ranges[odo.params[q]][:2]
+        grid = np.clip(around[q] + np.linspace(-half, half, n), lo, hi)
+        per_log = np.empty((n, data.n_logs))
+        for g, v in enumerate(grid):
+            x = list(around)
+            x[q] = float(v)
+            per_log[g] = data.evaluate((odo.effect(x),))[0]
+        for j in range(data.n_logs):
+            k = int(np.argmin(per_log[:, j]))
+            v = grid[k]
+            if 0 < k < n - 1:
+                ym, y0, yp = per_log[k - 1, j], per_log[k, j], per_log[k + 1, j]
+                den = ym - 2 * y0 + yp
+                if np.isfinite(den) and den > 0 and grid[k + 1] > grid[k - 1]:
+                    v = v + 0.25 * (grid[k + 1] - grid[k - 1]) * (ym - yp) / den
+            vals[j, q] = v
+    fitted = data.evaluate_per_log(vals)
+    return {"distance": vals[:, 0].round(5).tolist(), "heading": vals[:, 1].round(5).tolist(),
+            "distance_mean": float(vals[:, 0].mean()), "distance_sd": float(vals[:, 0].std()),
+            "heading_mean": float(vals[:, 1].mean()), "heading_sd": float(vals[:, 1].std()),
+            "ev": fitted}

@@ -16,13 +16,15 @@ library (sonar cross-talk).
 from __future__ import annotations
 
 import dataclasses
+import sys
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+from tqdm import tqdm
 
 from .. import runlog
-from ..config import RobotConfig
+from ..config import RobotConfig, SonarConfig
 from ..errors import UsageError
 from ..sim import effects as fx
 from ..sim import kernel
@@ -125,18 +127,21 @@ def _point(q):
 def record(programs: Sequence[str], effects: Sequence[fx.Effect] | str, runs: int, log_dir: str | Path,
            world: World | str = "corridor", seed: int = 0, tracker_sigma: tuple | None = TRACKER_SIGMA,
            time_limit_s: float | None = None, truth_path: str | Path | None = None,
-           truth_extra: dict | None = None, first_run: int = 0, progress: bool = False) -> list[Path]:
+           truth_extra: dict | None = None, first_run: int = 0, progress: bool = False,
+           sonar: SonarConfig = SonarConfig()) -> list[Path]:
     """Run every program ``runs`` times in the pseudo-reality; write one log per run.
 
     Run ``r`` of program ``p`` starts at :func:`start_poses` ``[r]`` and keys
     its random effects on ``(seed, 1000 p + r)``.  ``tracker_sigma`` = None
     writes odometry only.  ``truth_path`` (None: ``<log_dir>.truth.json``
-    beside the directory) receives the sealed truth.  Returns the log paths.
+    beside the directory) receives the sealed truth.  ``sonar`` is the beam the
+    pseudo-reality samples (e.g. more rays per cone than the diagnosis' nominal
+    5).  Returns the log paths.
     """
     world = load_world(world) if isinstance(world, str) else world
     effects = fx.parse_spec(effects) if isinstance(effects, str) else tuple(effects)
     robot = RobotConfig() if time_limit_s is None else RobotConfig(time_limit_s=float(time_limit_s))
-    sim = Simulator(world, cases=1, robot=robot, effects=effects, seed=seed)
+    sim = Simulator(world, cases=1, robot=robot, sonar=sonar, effects=effects, seed=seed)
     log_dir = Path(log_dir)
     if log_dir.exists() and any(log_dir.glob("*.jsonl")):
         raise UsageError(f"{log_dir} already holds run logs; record into an empty directory")
@@ -147,7 +152,7 @@ def record(programs: Sequence[str], effects: Sequence[fx.Effect] | str, runs: in
     sources = ["odometry"] + (["tracker"] if tracker_sigma is not None else [])
     paths = []
     jobs = [(p, r) for p in range(len(programs)) for r in range(first_run, first_run + runs)]
-    bar = _bar(len(jobs), progress, "record")
+    bar = tqdm(total=len(jobs), desc="record", unit="run", file=sys.stderr, disable=not progress)
     for p, r in jobs:
         tr = sim.trajectory(programs[p], case=1000 * p + r, start_pose=poses[r])
         header = runlog.make_header(programs[p], world.name, world.path, world.sha256, r, poses[r], robot,
@@ -177,16 +182,72 @@ def record(programs: Sequence[str], effects: Sequence[fx.Effect] | str, runs: in
     return paths
 
 
-def _bar(total: int, on: bool, desc: str):
-    if on:
-        from tqdm import tqdm
-        return tqdm(total=total, desc=desc, unit="run", file=__import__("sys").stderr)
+def record_bridge(programs: Sequence[str], effects: Sequence[fx.Effect] | str, runs: int, log_dir: str | Path,
+                  world: World | str = "corridor", seed: int = 0, tracker_sigma: tuple | None = None,
+                  time_limit_s: float = 60.0, truth_path: str | Path | None = None,
+                  truth_extra: dict | None = None, progress: bool = False) -> list[Path]:
+    """Run logs written by the B21 bridge driving the emulated B21r, end to end.
 
-    class _Null:
-        def update(self, n):
-            pass
+    Each (program, run) is one fitness case: a fresh emulator (carrying
+    ``effects``, as ``gprobot emulate --effects`` would) at :func:`start_poses`
+    ``[r]``, paired with a :class:`gprobot.b21.bridge.Bridge` in lockstep on a
+    virtual clock in this process (the path of ``gprobot run --port
+    emulate://``), behind the same guards.  The bridge logs odometry only; with
+    ``tracker_sigma`` the emulator's true pose at each period's sensing moment,
+    plus Gaussian noise, is added as a tracker, as a motion-capture export would.
+    """
+    from ..b21.bridge import Bridge
+    from ..b21.emulator import Emulator
+    from ..interpreter import Controller
+    world = load_world(world) if isinstance(world, str) else world
+    effects = fx.parse_spec(effects) if isinstance(effects, str) else tuple(effects)
+    robot = RobotConfig(time_limit_s=float(time_limit_s))
+    log_dir = Path(log_dir)
+    if log_dir.exists() and any(log_dir.glob("*.jsonl")):
+        raise UsageError(f"{log_dir} already holds run logs; record into an empty directory")
+    log_dir.mkdir(parents=True, exist_ok=True)
+    poses = start_poses(world, runs, seed, robot.radius_m)
+    rng = np.random.default_rng([int(seed), 0xB21])
+    envd = {"name": world.name, "file": str(world.path), "sha256": world.sha256}
+    jobs = [(p, r) for p in range(len(programs)) for r in range(runs)]
+    paths = []
+    for p, r in tqdm(jobs, desc="bridge", unit="run", file=sys.stderr, disable=not progress):
+        emu = Emulator(world, start_pose=poses[r], robot=robot, effects=effects, seed=int(seed) * 1000 + 100 * p + r,
+                       transport="lockstep")
+        url = emu.start()
+        path = log_dir / f"run-p{p:02d}-r{r:03d}.jsonl"
+        truth_poses = []
+        try:
+            with Bridge(url, robot=robot, start_pose=emu.sim.pose) as br:
+                br.run_case(Controller(programs[p], robot.turn_rate_rps), r, path, env=envd,
+                            time_limit_s=time_limit_s, on_period=lambda k, t: truth_poses.append(emu.sim.pose.copy()))
+        finally:
+            emu.stop()
+        if tracker_sigma is not None:
+            _add_tracker(path, np.array(truth_poses), tracker_sigma, rng)
+        paths.append(path)
+    doc = {"effects": fx.format_spec(effects), "generator": "bridge",
+           "effect_list": [{"name": e.name, "in_library": e.in_library, **e.magnitudes()} for e in effects],
+           "seed": int(seed), "tracker_sigma": None if tracker_sigma is None else list(tracker_sigma),
+           "logs": [q.name for q in paths], **(truth_extra or {})}
+    truth_path = Path(truth_path) if truth_path is not None else log_dir.with_name(log_dir.name + ".truth.json")
+    truth_mod.seal(doc, truth_path)
+    return paths
 
-        def close(self):
-            pass
-    return _Null()
 
+def _add_tracker(path: Path, poses: np.ndarray, sigma: tuple, rng: np.random.Generator) -> None:
+    """Rewrite a bridge log with a tracker pose on every step (the true pose plus noise)."""
+    import json
+    lines = path.read_text().splitlines()
+    head = json.loads(lines[0])
+    head["pose_sources"] = list(head.get("pose_sources", ["odometry"])) + ["tracker"]
+    out = [json.dumps(head)]
+    k = 0
+    for line in lines[1:]:
+        d = json.loads(line)
+        if "sonar" in d and "cmd_turn" in d and k < len(poses):
+            q = poses[k] + rng.normal(size=3) * np.array([sigma[0], sigma[0], sigma[1]])
+            d["tracker"] = [round(float(v), 6) for v in q]
+            k += 1
+        out.append(json.dumps(d))
+    path.write_text("\n".join(out) + "\n")

@@ -37,6 +37,7 @@ from ..config import RobotConfig, SonarConfig, sonar_bearings_rad
 from ..errors import UsageError
 from ..interpreter import Program
 from ..interpreter import execute as interpreter_execute  # THE interpreter
+from ..interpreter import terminal_values
 from ..sim import effects as fx_mod
 from ..sim import kernel
 from ..sim.fitness import case_raw_fitness, fitness_code
@@ -122,6 +123,19 @@ def decide_logged(codes, spans, sonar, cmd_turn, turn_rate, out):
         out[k] = turn
         prev = cmd_turn[k]
 
+
+
+@numba.njit(cache=True, parallel=True)
+def decide_rows(codes, spans, offsets, prog_of, sonar, prev_turn, turn_rate, out):
+    """THE interpreter on each row's readings with that row's previous command in force;
+    row k runs program ``prog_of[k]`` (an index into the flat population arrays)."""
+    n = sonar.shape[0]
+    for k in prange(n):
+        frames = np.empty(codes.shape[0] + 1, dtype=np.int64)
+        saved = np.empty(codes.shape[0] + 1)
+        turn, _ = interpreter_execute(codes, spans, offsets[prog_of[k]], sonar[k], prev_turn[k], turn_rate,
+                                      frames, saved)
+        out[k] = turn
 
 
 @numba.njit(cache=True)
@@ -377,10 +391,6 @@ def _robot_from_header(h: dict) -> RobotConfig:
 
 
 # --- replays --------------------------------------------------------------------
-def fx_vector(effects: Sequence) -> np.ndarray:
-    return fx_mod.pack(effects)
-
-
 def predict_sonar(ls: LogSet, fx: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
     """Simulated readings at the logged poses under ``fx`` (noise and cross-talk off).
 
@@ -434,6 +444,48 @@ def apply_ring(ls: LogSet, base: np.ndarray, period: float) -> np.ndarray:
     return out
 
 
+def gather_observed(ls: LogSet, base: np.ndarray) -> np.ndarray:
+    """Readings under the firing schedule the logs show: at each step, each sonar's
+    reading from ``base`` (a full-step replay without ring timing) at the step where
+    its logged reading last changed (a sonar that did not fire repeats bit for bit)."""
+    ch = np.ones(ls.sonar.shape, dtype=bool)
+    ch[1:] = ls.sonar[1:] != ls.sonar[:-1]
+    ch[ls.starts[:-1]] = True
+    pos = np.where(ch, np.arange(len(ls.steps))[:, None], 0)
+    idx = np.maximum.accumulate(pos, axis=0)
+    out = np.empty_like(base)
+    gather(base, idx, out)
+    return out
+
+
+def lagged(ls: LogSet, base: np.ndarray, lags: np.ndarray) -> np.ndarray:
+    """``base`` (one row per step) with sonar i taken ``lags[i]`` steps back (within its log)."""
+    rows = np.arange(len(ls.steps))
+    out = np.empty_like(base)
+    for i, lag in enumerate(np.asarray(lags, dtype=np.int64)):
+        src = rows - np.minimum(ls.steps, lag)
+        out[:, i] = base[src, i]
+    return out
+
+
+def fire_poses(ls: LogSet, interval_s: float, t0_s: float) -> np.ndarray:
+    """The pose at which each step's newest reading was taken, when a group of sonars
+    fires every ``interval_s`` from ``t0_s``: interpolated between the logged poses of
+    the step before and the step itself (the firing falls between them)."""
+    dt = ls.robot.control_period_s
+    t = ls.steps * dt
+    n = np.floor((t - t0_s) / interval_s)
+    tf = t0_s + n * interval_s
+    inside = (n >= 0) & (tf > t - dt + 1e-12) & (ls.steps > 0)
+    frac = np.where(inside, (tf - (t - dt)) / dt, 1.0)
+    prev = ls.poses[np.maximum(np.arange(len(t)) - 1, 0)]
+    d = ls.poses - prev
+    d[:, 2] = np.arctan2(np.sin(d[:, 2]), np.cos(d[:, 2]))
+    out = prev + frac[:, None] * d
+    out[~inside] = ls.poses[~inside]
+    return np.ascontiguousarray(out)
+
+
 def predict_velocities(ls: LogSet, fx: np.ndarray) -> np.ndarray:
     out = np.empty((len(ls.steps), 2))
     actuate_logged(ls.cmd, ls.starts, ls.rp, fx, out)
@@ -470,10 +522,6 @@ def odometry_residual(ls: LogSet, distance: float = 0.0, heading: float = 0.0,
     return out
 
 
-def _wrap(a):
-    return np.arctan2(np.sin(a), np.cos(a))
-
-
 def decision_residual(ls: LogSet) -> np.ndarray:
     """Interpreter command minus logged command, per step (exactly 0 when nothing differs)."""
     out = np.empty(len(ls.steps))
@@ -482,6 +530,88 @@ def decision_residual(ls: LogSet) -> np.ndarray:
         decide_logged(prog.codes, prog.spans, np.ascontiguousarray(ls.sonar[a:b]),
                       np.ascontiguousarray(ls.cmd[a:b, 0]), ls.robot.turn_rate_rps, out[a:b])
     return out - ls.cmd[:, 0]
+
+
+def _population(ls: LogSet):
+    if getattr(ls, "_pop", None) is None:
+        ls._pop = tree.Population.from_programs([p.codes for p in ls.programs])
+    return ls._pop
+
+
+def decisions(ls: LogSet, sonar: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+    """THE interpreter's turn command on ``sonar`` (readings of ``rows``), with the logged
+    previous command in force: what the controller would have decided had it seen them."""
+    rows = np.arange(len(ls.steps)) if rows is None else np.asarray(rows)
+    pop = _population(ls)
+    prev = np.where(ls.steps[rows] > 0, ls.cmd[np.maximum(rows - 1, 0), 0], 0.0)
+    out = np.empty(len(rows))
+    decide_rows(pop.codes, pop.spans, pop.offsets, np.ascontiguousarray(ls.log_of[rows]),
+                np.ascontiguousarray(sonar), np.ascontiguousarray(prev), ls.robot.turn_rate_rps, out)
+    return out
+
+
+def clear_decisions(ls: LogSet, sonar: np.ndarray, rows: np.ndarray, margin_m: float, tries: int = 4,
+                    seed: int = 0) -> np.ndarray:
+    """Rows where the controller's decision on ``sonar`` is *clear*: it stays the same
+    when every reading moves by +-``margin_m`` (``tries`` random sign patterns).
+
+    A comparator controller such as ``(IFLTE FR FL TL TR)`` steers so that its two
+    readings stay nearly equal, so its decision is a coin toss at many steps; a
+    simulator that differs there by a millimetre flips it without mattering.
+    """
+    base = decisions(ls, sonar, rows)
+    ok = np.ones(len(rows), dtype=bool)
+    rng = np.random.default_rng([int(seed), 0xDEC])
+    maxr = ls.robot.sonar_limit_m
+    for _ in range(tries):
+        u = rng.choice((-1.0, 1.0), size=sonar.shape)
+        ok &= np.abs(decisions(ls, np.minimum(sonar + margin_m * u, maxr), rows) - base) < 1e-9
+    return ok
+
+
+def decision_flips(ls: LogSet, sim: np.ndarray, rows: np.ndarray | None = None,
+                   reference: np.ndarray | None = None, margin_m: float = 0.0) -> dict:
+    """How often the controller decides differently on ``sim`` than on ``reference``
+    (default: the logged readings) at the same ``rows``, counting only steps whose
+    reference decision is clear by ``margin_m`` (:func:`clear_decisions`): share of
+    steps, which sensor terminal the program reads differs most where it flips, at
+    what reference range, in which log and where."""
+    rows = np.arange(len(ls.steps)) if rows is None else np.asarray(rows)
+    ref = ls.sonar[rows] if reference is None else reference
+    d_sim = decisions(ls, sim, rows)
+    d_ref = decisions(ls, ref, rows)
+    clear = clear_decisions(ls, ref, rows, margin_m) if margin_m > 0 else np.ones(len(rows), dtype=bool)
+    flip = (np.abs(d_sim - d_ref) > 1e-9) & clear
+    out = {"steps": int(len(rows)), "clear_steps": int(clear.sum()), "flips": int(flip.sum()),
+           "share": float(flip.mean()) if len(rows) else 0.0}
+    if flip.any():
+        k = np.flatnonzero(flip)
+        tv_s, tv_r = np.empty((len(k), 14)), np.empty((len(k), 14))
+        for q, r in enumerate(k):
+            terminal_values(np.ascontiguousarray(sim[r]), tv_s[q])
+            terminal_values(np.ascontiguousarray(ref[r]), tv_r[q])
+        diff = np.abs(tv_s - tv_r)
+        which = np.empty(len(k), dtype=np.int64)
+        for q, r in enumerate(k):
+            used = _used_terminals(ls, int(ls.log_of[rows[r]]))
+            which[q] = used[int(np.argmax(diff[q, used]))] if len(used) else tree.SS
+        names, counts = np.unique(which, return_counts=True)
+        out["by_terminal"] = {tree.NAMES[int(n)]: int(c) for n, c in sorted(zip(names, counts), key=lambda x: -x[1])}
+        rng_at = tv_r[np.arange(len(k)), which]
+        h = np.histogram(np.minimum(rng_at, RANGE_BINS_M[-1] - 1e-9), bins=RANGE_BINS_M)[0]
+        out["by_reference_range_m"] = [{"range_m": [RANGE_BINS_M[b], RANGE_BINS_M[b + 1]], "flips": int(h[b])}
+                                       for b in range(len(h)) if h[b]]
+        out["by_log"] = np.bincount(ls.log_of[rows][k], minlength=ls.n_logs).tolist()
+        xy = ls.poses[rows[k], :2]
+        out["where_xy_median"] = [float(np.median(xy[:, 0])), float(np.median(xy[:, 1]))]
+    return out
+
+
+def _used_terminals(ls: LogSet, j: int) -> np.ndarray:
+    """The sensor terminals (and motor terminals, which also return readings) program j reads."""
+    codes = ls.programs[j].codes
+    return np.array(sorted({int(c) for c in codes if tree.FL <= c <= tree.TR and c not in (tree.EDG, tree.MSD)}),
+                    dtype=np.int64)
 
 
 @dataclass
@@ -614,4 +744,123 @@ def sensing_breakdown(ls: LogSet, sim: np.ndarray, rows: np.ndarray | None = Non
         out["worst_place_xy"] = [x0 + (worst[1] + 0.5) * PLACE_CELL_M, y0 + (worst[0] + 0.5) * PLACE_CELL_M]
     tb = (ls.steps[rows] * ls.robot.control_period_s // 30).astype(int)
     out["per_time_30s"] = [float(a[tb == b].mean()) if (tb == b).any() else None for b in range(int(tb.max()) + 1)]
+    return out
+
+
+# --- structure from the data ---------------------------------------------------------
+def step_timing(ls: LogSet) -> dict:
+    """The logged control loop's timing against the simulator's fixed period.
+
+    The simulator advances exactly ``control_period_s`` per step; a bridge's loop
+    runs on a wall clock, so its periods jitter and may drift.  The replays index
+    time by step, so a real difference shows here first.
+    """
+    dt = ls.robot.control_period_s
+    d = np.concatenate([np.diff(lg.t) for lg in ls.logs if lg.n > 1])
+    if len(d) == 0:
+        return {"control_period_s": dt}
+    return {"control_period_s": dt, "mean_period_s": float(d.mean()), "sd_period_s": float(d.std()),
+            "min_period_s": float(d.min()), "max_period_s": float(d.max()),
+            "share_off_by_10pct": float((np.abs(d - dt) > 0.1 * dt).mean()),
+            "differs": bool(abs(d.mean() - dt) > 0.01 * dt or (np.abs(d - dt) > 0.1 * dt).mean() > 0.05)}
+
+
+def ring_schedule(ls: LogSet, sim: np.ndarray, period_s: float | None = None, min_repeat_share: float = 0.5,
+                  min_change_m: float = 0.03) -> dict:
+    """Which sonars fire together and in what order, from readings that repeat bit for bit.
+
+    A sonar that did not fire in a period repeats its last reading exactly, so
+    where the simulator says a reading should change (by ``min_change_m``, well
+    above the log's rounding and what pose noise moves) but the logged one
+    repeats, that sonar did not fire.  Sonars that fire at the same steps form a
+    group; the groups' order is that of their firing phase within the cycle
+    ``period_s`` (the ring period read off the logs, ``fit.ring_period_hint``).
+    """
+    dt = ls.robot.control_period_s
+    maxr = ls.robot.sonar_limit_m
+    m = ls.sonar.shape[1]
+    same = ls.log_of[1:] == ls.log_of[:-1]
+    L0, L1, S0, S1 = ls.sonar[:-1][same], ls.sonar[1:][same], sim[:-1][same], sim[1:][same]
+    informative = (np.abs(S1 - S0) > min_change_m) & (S1 < maxr - 1e-6) & (S0 < maxr - 1e-6) & \
+        (L1 < maxr - 1e-6) & (L0 < maxr - 1e-6)
+    fired = L1 != L0
+    n_inf = informative.sum(axis=0)
+    if n_inf.sum() < 50:
+        return {"observed": False, "note": "too few informative steps"}
+    share = np.where(n_inf > 0, (fired & informative).sum(axis=0) / np.maximum(n_inf, 1), 1.0)
+    repeat = float(1.0 - (fired & informative).sum() / informative.sum())
+    if repeat < min_repeat_share:
+        return {"observed": False, "repeat_share": repeat,
+                "note": "readings change whenever the geometry says they should: every sonar fires every period"}
+    steps = np.flatnonzero(same) + 1            # the step of each pair's second reading
+    # group sonars that fire at the same steps (where both are informative)
+    groups, left = [], list(range(m))
+    while left:
+        i = left.pop(0)
+        g = [i]
+        for k in list(left):
+            both = informative[:, i] & informative[:, k]
+            if both.sum() >= 10 and (fired[both, i] == fired[both, k]).mean() > 0.9:
+                g.append(k)
+        left = [k for k in left if k not in g]
+        groups.append(g)
+    n_g = len(groups)
+    fire_rate = float(np.mean(share))
+    cycle = float(period_s) if period_s else dt / max(fire_rate, 1e-9)
+    phase = []
+    for g in groups:
+        k = steps[fired[:, g[0]] & informative[:, g[0]]]
+        a = 2 * np.pi * ((ls.steps[k] * dt) % cycle) / cycle
+        phase.append(float(np.angle(np.exp(1j * a).mean()) % (2 * np.pi)) if len(k) else 0.0)
+    q = np.argsort(phase, kind="stable")
+    order = [groups[i] for i in q]
+    return {"observed": True, "repeat_share": repeat,
+            "groups_in_firing_order": [[int(i) + 1 for i in sorted(g)] for g in order],
+            "phase_in_cycle": [round(phase[i] / (2 * np.pi), 3) for i in q],
+            "n_groups": n_g, "fire_share_per_step": float(fire_rate), "cycle_s": cycle,
+            "group_interval_s": cycle / n_g,
+            "note": "sonars numbered 1-24; a cycle is the time for every sonar to fire once"}
+
+
+def structure(ls: LogSet, sim: np.ndarray, range_m: np.ndarray, incidence: np.ndarray,
+              ring_period_s: float | None = None, ring: dict | None = None) -> dict:
+    """The form of the sensing effects, read from the logs against the nominal geometry:
+    the ring's firing schedule, the blind zone's range and the specular loss's shape."""
+    maxr = ls.robot.sonar_limit_m
+    off = ls.robot.sonar_offset_m
+    L = ls.sonar
+    lost = (L >= maxr - 1e-6) & (sim < maxr - 1e-6)          # no echo where the geometry gives one
+    long_ = (L - sim > 0.05) & (sim < maxr - 1e-6)
+    out = {"ring": ring if ring is not None else ring_schedule(ls, sim, ring_period_s)}
+    # blind zone: the transducer ranges at which echoes go missing, head-on walls only
+    head_on = np.isfinite(incidence) & (np.degrees(np.nan_to_num(incidence)) < 20.0)
+    near = head_on & (range_m < 1.0)
+    if near.sum() >= 20:
+        edges = np.arange(0.0, 1.0001, 0.05)
+        b = np.digitize(range_m[near], edges) - 1
+        loss = [float(lost[near][b == q].mean()) if (b == q).sum() >= 5 else None for q in range(len(edges) - 1)]
+        lossy = [edges[q + 1] for q, v in enumerate(loss) if v is not None and v > 0.5]
+        out["blind"] = {"range_bins_m": edges.round(3).tolist(), "lost_share_head_on": loss,
+                        "blind_to_m": float(max(lossy)) if lossy else None,
+                        "note": "range from the transducer; readings are from the centre (+%.3f m)" % off}
+    # specular loss: share of readings lost or too long, per incidence of the sonar's axis
+    inc_deg = np.degrees(incidence)
+    edges = np.arange(0.0, 90.0001, 5.0)
+    ok = np.isfinite(inc_deg)
+    b = np.digitize(inc_deg[ok], edges) - 1
+    bad = (lost | long_)[ok]
+    curve = [float(bad[b == q].mean()) if (b == q).sum() >= 20 else None for q in range(len(edges) - 1)]
+    shape = {"incidence_bins_deg": edges.tolist(), "lost_or_long_share": curve}
+    vals = [(edges[q] + 2.5, v) for q, v in enumerate(curve) if v is not None]
+    if vals:
+        lo = min(v for _, v in vals)
+        hi = max(v for _, v in vals)
+        if hi - lo > 0.2:
+            mid = lo + 0.5 * (hi - lo)
+            x10 = next((x for x, v in vals if v >= lo + 0.1 * (hi - lo)), None)
+            x50 = next((x for x, v in vals if v >= mid), None)
+            x90 = next((x for x, v in vals if v >= lo + 0.9 * (hi - lo)), None)
+            shape.update({"onset_deg": x50, "width_10_90_deg": None if x10 is None or x90 is None else x90 - x10,
+                          "form": "step" if x10 is not None and x90 is not None and x90 - x10 <= 10 else "gradual"})
+    out["specular"] = shape
     return out
