@@ -252,8 +252,9 @@ def diagnosis_draws(doc: dict, n: int, seed: int, spec: str = "diagnosis") -> li
 
     Read defensively: an effect entry needs ``name`` and ``values`` (a dict of
     parameter -> number); ``uncertainty`` (1-sigma per parameter) may be missing
-    (taken as 0).  Entries the simulator does not know, or outside the diagnosis
-    library, are refused with a one-line error.  A diagnosis with no effects
+    (taken as 0); parameters the simulator's effect has no slot for are left
+    out (the effect keeps its default there).  An effect the simulator does not
+    know is refused with a one-line error.  A diagnosis with no effects
     (verdict ``none``) gives the nominal simulator.
     """
     from .gap.recorder import BLIND_MAGNITUDES
@@ -269,8 +270,8 @@ def diagnosis_draws(doc: dict, n: int, seed: int, spec: str = "diagnosis") -> li
         sig = e.get("uncertainty") if isinstance(e.get("uncertainty"), dict) else {}
         params = []
         for k, v in e["values"].items():
-            if k not in fields:
-                raise UsageError(f"robust spec {spec!r}: effect {cls.name!r} has no parameter {k!r}")
+            if k not in fields:        # a value this simulator's effect has no slot for (e.g. a finer model's)
+                continue
             s = sig.get(k, 0.0)
             s = float(s) if isinstance(s, (int, float)) and math.isfinite(s) and s > 0 else 0.0
             params.append((k, _number(str(v), f"{cls.name} {k}", spec), s))

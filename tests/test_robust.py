@@ -120,8 +120,14 @@ def test_bad_diagnosis_files_are_usage_errors(tmp_path):
         robust.parse(str(_diag(tmp_path, {"effects": "latency"})))
     with pytest.raises(UsageError, match="has no name and values"):
         robust.parse(str(_diag(tmp_path, {"effects": [{"name": "latency"}]})))
-    with pytest.raises(UsageError, match="no parameter 'lag'"):
-        robust.parse(str(_diag(tmp_path, {"effects": [{"name": "latency", "values": {"lag": 1}}]})))
+    with pytest.raises(UsageError, match="unknown effect 'warp'"):
+        robust.parse(str(_diag(tmp_path, {"effects": [{"name": "warp", "values": {"x": 1}}]})))
+
+
+def test_diagnosis_values_without_a_slot_are_left_out(tmp_path):
+    doc = {"effects": [{"name": "ring", "values": {"period_s": 0.4, "groups": 4, "group_interval_s": 0.1},
+                        "uncertainty": {"period_s": 0.0, "groups": 0.0}}]}
+    assert robust.parse(f"{_diag(tmp_path, doc)}:2").configurations == ((fx.RingFiring(period_s=0.4),),) * 2
 
 
 @pytest.mark.parametrize("rule", ["median", "q", "q1.5", "q-0.1", "worst-case"])
@@ -227,3 +233,30 @@ def test_cli_bad_robust_input_exits_2(tmp_path, capsys):
     assert "bad robust rule" in capsys.readouterr().err
     assert run_cli("evolve", "--robust-rule", "mean", "--out", tmp_path / "c") == 2
     assert "goes with --robust" in capsys.readouterr().err
+
+
+CANNED_DIAGNOSIS = {"verdict": "ambiguous", "spec": "latency:latency_s=0.3",
+                    "effects": [{"name": "latency", "values": {"latency_s": 0.3}, "uncertainty": {"latency_s": 0.05}}],
+                    "ambiguous_with": ["turn_gain"], "seconds": 0.0}
+
+
+def test_experiment_smoke(tmp_path, monkeypatch):
+    """The whole pipeline at tiny sizes.  The diagnosis itself is tested in test_gap.py and costs a
+    minute here, so a canned (ambiguous) diagnosis stands in for it."""
+    import numba
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import robust_transfer
+    monkeypatch.setenv("NUMBA_NUM_THREADS", str(numba.config.NUMBA_NUM_THREADS))
+    monkeypatch.setattr(robust_transfer, "diagnose_task", lambda t: dict(CANNED_DIAGNOSIS))
+    assert robust_transfer.main(["--tiny", "--out", str(tmp_path), "--workers", "1"]) == 0
+    doc = json.loads((tmp_path / "robust_transfer_quick.json").read_text())
+    assert [r["method"] for r in doc["table"]] == list(robust_transfer.METHODS)
+    assert {r["generator"] for r in doc["realities"]} == {"gprobot", "foreign"}
+    for r in doc["table"]:
+        for c in r["cells"].values():
+            assert 0 <= c["survived"] <= c["tests"] == 10 and c["survived"] == sum(c["per_run_survived"])
+    for t in doc["per_reality"]:
+        for m in robust_transfer.METHODS[1:]:
+            assert 0 <= t[m]["fisher_p_pooled"] <= 1 and 0 <= t[m]["permutation_p_per_run"] <= 1
+    assert (tmp_path / "robust_transfer_quick.png").exists()
+    assert "| robust-diagnosis |" in (tmp_path / "robust_transfer_quick_table.md").read_text()

@@ -1,0 +1,387 @@
+"""Robust transfer: do controllers evolved across simulator configurations survive pseudo-realities?
+
+Issue 15 item 2.  Controller sets (one best-of-run per GP seed):
+
+* ``nominal``: evolved in the nominal simulator;
+* ``corrected``: evolved in the simulator the diagnosis corrected (one per pseudo-reality);
+* ``robust-grid``: ``--robust`` over a grid of configurations (seed 003's form, 2 or 3 magnitudes
+  of 3 effects);
+* ``robust-random``: ``--robust`` over random draws from broad ranges (domain randomisation);
+* ``robust-diagnosis``: ``--robust`` over draws from the diagnosis' fitted magnitudes and
+  uncertainties (one per pseudo-reality).
+
+Pseudo-realities from both generators: gprobot's recorder (``gprobot.gap.recorder.draw_blind``:
+the nominal simulator plus hidden effects) and the foreign generator (``gprobot.foreign.draw_case``:
+its own physics), of the kinds single, pair and outside (cross-talk / a dead sonar: outside the
+diagnosis library, so *unexplained* by design).  For each: record logs with 4 fixed controllers,
+diagnose them blind (logs only), evolve, and test every best individual 10 times in the
+pseudo-reality (10 jittered start poses that are not training poses, as the paper tested its best
+10 times, 8 of 10 surviving).
+
+Statistics: per pseudo-reality, robust against nominal, a two-sided Fisher exact test on the
+pooled test runs and an exact permutation test on the per-run survival counts (the GP run is the
+unit of replication; ``scipy.stats``); across pseudo-realities, a paired sign-flip permutation test
+on the per-reality survival shares (the pseudo-reality is the unit).
+
+    python experiments/robust_transfer.py                 # the reduced run committed (see docs/robust.md)
+    python experiments/robust_transfer.py --full          # the issue's size (hours on 2 cores)
+    python experiments/robust_transfer.py --quick         # CI smoke: *_quick files
+
+Writes ``OUT/robust_transfer[_quick].json``, ``.png`` and ``_table.md`` (default figures/).
+Finished tasks are cached one file each under ``runs/robust_transfer[_quick]/`` (``gprobot.runner``):
+a rerun skips them.
+"""
+from __future__ import annotations
+
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _common  # noqa: E402  (puts the repository on sys.path)
+
+TEST_RUNS = 10          # paper 4.3: the best individual was tested 10 times
+PASS = 8                # ... and survived 8 of them
+#: the fixed controllers whose logs the diagnosis reads (those of experiments/gap_transfer.py)
+PROGS = ["(IFLTE FR FL TL TR)",
+         "(IFLTE FM MSD (IFLTE FR FL TL TR) (IFLTE BR EDG TR (IFLTE FR EDG TL RHALT)))",
+         "(IFLTE FL EDG TR (IFLTE FR EDG TL RHALT))",
+         "(IFLTE BL FL FL TL)"]
+METHODS = ("nominal", "corrected", "robust-grid", "robust-random", "robust-diagnosis")
+ROBUST = ("robust-grid", "robust-random", "robust-diagnosis")
+
+#: the grid: 2 (3 in --full) magnitudes of the three effects that cost the nominal bests most in
+#: docs/gap.md's transfer experiment
+GRID = {2: "grid:latency:latency_s=0.2|0.7;turn_gain:gain=0.75|1.25;specular:critical_deg=20|45,multipath=1",
+        3: "grid:latency:latency_s=0.1|0.4|0.8;turn_gain:gain=0.7|1|1.3;specular:critical_deg=15|30|60,multipath=1"}
+#: domain randomisation over the blind-validation ranges of the behaviour-changing library effects
+RANDOM_BODY = ("latency:latency_s=0..1;turn_gain:gain=0.6..1.4;speed:scale=0.7..1.3;"
+               "specular:critical_deg=10..80,multipath=0..1;beam:half_deg=5..40;noise:sigma_m=0..0.05")
+
+
+def settings(size: str) -> dict:
+    if size == "tiny":        # the test suite's smoke run
+        return {"population": 8, "generations": 2, "cases": 1, "seeds": 1, "time_limit_s": 10.0, "log_runs": 2,
+                "log_s": 10.0, "grid_levels": 2, "grid_first": 2, "random_n": 2, "diag_n": 2, "kinds": ("single",),
+                "rule": "q0.25"}
+    if size == "quick":
+        return {"population": 10, "generations": 2, "cases": 2, "seeds": 2, "time_limit_s": 30.0, "log_runs": 2,
+                "log_s": 40.0, "grid_levels": 2, "grid_first": 2, "random_n": 2, "diag_n": 2, "kinds": ("single",),
+                "rule": "q0.25"}
+    if size == "full":
+        return {"population": 75, "generations": 20, "cases": 3, "seeds": 8, "time_limit_s": 120.0, "log_runs": 2,
+                "log_s": 120.0, "grid_levels": 3, "grid_first": None, "random_n": 27, "diag_n": 16,
+                "kinds": ("single", "single", "pair", "pair", "outside"), "rule": "q0.25"}
+    return {"population": 24, "generations": 5, "cases": 3, "seeds": 3, "time_limit_s": 60.0, "log_runs": 2,
+            "log_s": 60.0, "grid_levels": 2, "grid_first": None, "random_n": 8, "diag_n": 4,
+            "kinds": ("single", "pair", "outside"), "rule": "q0.25"}
+
+
+def realities(st: dict, seed: int) -> list[dict]:
+    """Pseudo-realities of both generators, one per kind in ``st["kinds"]`` each, drawn from ``seed``."""
+    from gprobot.foreign import draw_case
+    from gprobot.gap import recorder
+    from gprobot.sim import effects as fx
+    out = []
+    for i, kind in enumerate(st["kinds"]):
+        s = seed * 1000 + i
+        _, effs = recorder.draw_blind(s, kind)
+        out.append({"key": f"g{i}-{kind}", "generator": "gprobot", "kind": kind, "spec": fx.format_spec(effs), "seed": s})
+        _, spec = draw_case(s, kind)
+        out.append({"key": f"f{i}-{kind}", "generator": "foreign", "kind": kind, "spec": spec, "seed": s})
+    return out
+
+
+# --------------------------------------------------------------------------- tasks (run on workers)
+def diagnose_task(t: dict) -> dict:
+    """Record logs in a pseudo-reality (either generator), then diagnose them from the logs alone."""
+    from gprobot.gap import diagnosis, recorder
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        logs, truth = Path(tmp) / "logs", Path(tmp) / "logs.truth.json"
+        if t["generator"] == "gprobot":
+            recorder.record(PROGS, t["spec"], t["log_runs"], logs, seed=t["seed"], time_limit_s=t["log_s"],
+                            truth_path=truth)
+        else:
+            from gprobot.foreign import generate
+            generate(PROGS, t["spec"], t["log_runs"], logs, seed=t["seed"], time_limit_s=t["log_s"],
+                     truth_path=truth, created="2026-01-01T00:00:00Z")
+        doc = diagnosis.diagnose([logs], seed=t["seed"]).doc          # never sees the truth file
+    return {"verdict": doc.get("verdict"), "spec": doc.get("spec") or "none",
+            "effects": [{"name": e["name"], "values": e.get("values", {}), "uncertainty": e.get("uncertainty", {})}
+                        for e in doc.get("effects", [])],
+            "ambiguous_with": list(doc.get("ambiguous_with", [])), "seconds": time.perf_counter() - t0}
+
+
+def test_poses(world, seed: int) -> np.ndarray:
+    from gprobot.gap.recorder import start_poses
+    n = len(world.start_poses)
+    return start_poses(world, n + TEST_RUNS, seed)[n:]      # jittered, none of them a training pose
+
+
+def test_in(program: str, reality: dict, T: float, seed: int) -> list[bool]:
+    """Did ``program`` survive each of the 10 test runs in this pseudo-reality?"""
+    from gprobot.sim.world import load_world
+    world = load_world("corridor")
+    poses = test_poses(world, seed)
+    if reality["generator"] == "gprobot":
+        from gprobot.config import RobotConfig
+        from gprobot.sim import kernel
+        from gprobot.sim.simulator import Simulator
+        from gprobot.tree import Population
+        sim = Simulator(world, cases=poses, robot=RobotConfig(time_limit_s=T), effects=reality["spec"],
+                        seed=seed + 1, threads=1, memo=False)
+        res = sim.evaluate_cases(Population.from_sexprs([program]))
+        return [bool(x) for x in res.reason[0] == kernel.REASON_TIME]
+    from gprobot.foreign import constants as C
+    from gprobot.foreign import effects as E
+    from gprobot.foreign import generator as G
+    from gprobot.foreign.environment import load_environment
+    from gprobot.interpreter import Program
+    env = load_environment("corridor")
+    prog = Program.parse(program)
+    n_steps = int(round(T / C.CONTROL_PERIOD_S))
+    out = []
+    for r, pose in enumerate(poses):
+        key = np.uint64(np.random.default_rng([seed, r, 0x7E57]).integers(0, 2 ** 63))
+        out.append(G.simulate(prog, env, pose, E.parse_spec(reality["spec"]), n_steps, key)["reason"] == "time_limit")
+    return out
+
+
+def evolve_task(t: dict) -> dict:
+    """One GP run (plain or robust); its best tested in the pseudo-realities of ``t["test_in"]``."""
+    from gprobot import robust
+    from gprobot.config import GPConfig, RobotConfig
+    from gprobot.evolve import run
+    from gprobot.sim.simulator import Simulator
+    from gprobot.sim.world import load_world
+    world = load_world("corridor")
+    T = t["time_limit_s"]
+    robot = RobotConfig(time_limit_s=T)
+    t0 = time.perf_counter()
+    if t["configurations"] is None:
+        fit = Simulator(world, cases=t["cases"], robot=robot, effects=t["sim_spec"], seed=t["gp_seed"], threads=1)
+    else:
+        cs = robust.from_json(t["method"], t["configurations"])
+        fit = robust.RobustFitness(cs, t["rule"], world, cases=t["cases"], robot=robot, seed=t["gp_seed"], threads=1)
+    res = run(GPConfig(population=t["population"], generations=t["generations"], fitness_cases=t["cases"]),
+              fit, seed=t["gp_seed"])
+    evolve_s = time.perf_counter() - t0
+    tests = {r["key"]: test_in(res.best_program, r, T, t["test_seed"]) for r in t["test_in"]}
+    return {"best": res.best_program, "best_raw": res.best_raw, "tests": tests, "evolve_s": evolve_s,
+            "configurations": 1 if t["configurations"] is None else len(t["configurations"])}
+
+
+def task(t: dict) -> dict:
+    import os
+    import numba
+    # a Dask worker's numba may already run its threads while the worker's environment names
+    # another count; numba then refuses to compile ("Cannot set NUMBA_NUM_THREADS ...").  Keep
+    # the environment at the count in force (results never depend on it).
+    os.environ["NUMBA_NUM_THREADS"] = str(numba.config.NUMBA_NUM_THREADS)
+    return diagnose_task(t) if t["task"] == "diagnose" else evolve_task(t)
+
+
+# --------------------------------------------------------------------------- statistics
+def fisher_p(a: int, n_a: int, b: int, n_b: int) -> float:
+    from scipy.stats import fisher_exact
+    return float(fisher_exact([[a, n_a - a], [b, n_b - b]]).pvalue)
+
+
+def permutation_p(x, y) -> float:
+    """Two-sided exact permutation p of the difference of means of independent samples."""
+    from scipy.stats import permutation_test
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    if np.ptp(np.concatenate([x, y])) == 0:
+        return 1.0
+    return float(permutation_test((x, y), lambda a, b: np.mean(a) - np.mean(b), n_resamples=100_000,
+                                  alternative="two-sided").pvalue)
+
+
+def paired_p(d) -> float:
+    """Two-sided sign-flip permutation p of the mean of paired differences (exact for few pairs)."""
+    from scipy.stats import permutation_test
+    d = np.asarray(d, float)
+    if not np.any(d):
+        return 1.0
+    return float(permutation_test((d,), np.mean, permutation_type="samples", n_resamples=100_000,
+                                  alternative="two-sided").pvalue)
+
+
+def cell(runs: list[list[bool]]) -> dict:
+    per_run = [int(sum(r)) for r in runs]
+    k, n = sum(per_run), TEST_RUNS * len(per_run)
+    return {"survived": k, "tests": n, "wilson95": list(_common.wilson(k, n)), "per_run_survived": per_run,
+            "runs_with_8_of_10": int(sum(c >= PASS for c in per_run))}
+
+
+def summarise(reals: list[dict], diags: dict, runs: dict, st: dict) -> dict:
+    """The table (each controller set across each pseudo-reality), per-reality tests, the targets."""
+    seeds = range(st["seeds"])
+    table = []
+    for m in METHODS:
+        cells = {r["key"]: cell([runs[(m, r["key"], s)]["tests"][r["key"]] for s in seeds]) for r in reals}
+        shares = [c["runs_with_8_of_10"] / st["seeds"] for c in cells.values()]
+        # per GP seed: in how many pseudo-realities its controller (set) survives >= 8 of 10
+        per_seed = [sum(runs[(m, r["key"], s)]["tests"][r["key"]].count(True) >= PASS for r in reals) for s in seeds]
+        table.append({"method": m, "cells": cells, "per_seed_realities_passed": per_seed,
+                      "share_of_reality_runs_passing": float(np.mean(shares)),
+                      "realities_where_most_runs_pass": int(sum(x > 0.5 for x in shares)),
+                      "meets_target": bool(np.mean(shares) >= 0.8)})
+    by = {row["method"]: row for row in table}
+    nom = by["nominal"]
+    tests = []
+    for r in reals:
+        a = nom["cells"][r["key"]]
+        row = {"reality": r["key"], "generator": r["generator"], "kind": r["kind"], "spec": r["spec"],
+               "verdict": diags[r["key"]]["verdict"], "diagnosed": diags[r["key"]]["spec"]}
+        for m in METHODS[1:]:
+            b = by[m]["cells"][r["key"]]
+            row[m] = {"fisher_p_pooled": fisher_p(b["survived"], b["tests"], a["survived"], a["tests"]),
+                      "permutation_p_per_run": permutation_p(b["per_run_survived"], a["per_run_survived"]),
+                      "difference": (b["survived"] - a["survived"]) / a["tests"]}
+        tests.append(row)
+    across = {}
+    for m in METHODS[1:]:
+        d = [(by[m]["cells"][r["key"]]["survived"] - nom["cells"][r["key"]]["survived"]) / nom["cells"][r["key"]]["tests"]
+             for r in reals]
+        across[m] = {"mean_difference_in_survival_share": float(np.mean(d)), "paired_permutation_p": paired_p(d),
+                     "realities_better": int(sum(x > 0 for x in d)), "realities_worse": int(sum(x < 0 for x in d))}
+    return {"table": table, "per_reality": tests, "across_realities": across}
+
+
+# --------------------------------------------------------------------------- the run
+def main(argv=None) -> int:
+    ap = _common.parser(__doc__.splitlines()[0])
+    ap.add_argument("--full", action="store_true", help="the issue's size: 8 seeds, pop 75, 20 generations, ...")
+    ap.add_argument("--tiny", action="store_true", help=argparse_suppress())
+    if not any(a.dest == "scheduler" for a in ap._actions):
+        ap.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                        help="an existing Dask cluster (tcp://HOST:PORT), or 'inline' (no Dask)")
+    a = ap.parse_args(argv)
+    size = "tiny" if a.tiny else "quick" if a.quick else "full" if a.full else "reduced"
+    st = settings(size)
+    T = st["time_limit_s"]
+    reals = realities(st, a.seed)
+    gp_seeds = [a.seed * 100 + k + 1 for k in range(st["seeds"])]
+    test_seed = a.seed * 1000 + 17
+    name = "robust_transfer_quick" if size in ("tiny", "quick") else "robust_transfer"
+    cache = Path(a.out if size == "tiny" else _common.ROOT / "runs") / f"{name}_{size}_cache"
+    scheduler = a.scheduler or ("inline" if (a.workers or 2) == 1 else None)
+    from gprobot import robust, runner
+    t0 = time.perf_counter()
+    common = {k: st[k] for k in ("population", "generations", "cases", "time_limit_s", "rule")}
+    dtasks = [{"task": "diagnose", **{k: r[k] for k in ("generator", "spec", "seed")},
+               "log_runs": st["log_runs"], "log_s": st["log_s"]} for r in reals]
+    dres = runner.run_tasks(task, dtasks, cache=cache, desc="diagnoses", scheduler=scheduler, workers=a.workers)
+    diags = {r["key"]: d for r, d in zip(reals, dres)}
+
+    grid = robust.parse(GRID[st["grid_levels"]], a.seed)
+    grid_conf = robust.to_json(grid)[:st["grid_first"]] if st["grid_first"] else robust.to_json(grid)
+    rand = robust.parse(f"random:{st['random_n']}:{RANDOM_BODY}", a.seed)
+    etasks, keys = [], []
+    for s in gp_seeds:
+        base = {"task": "evolve", **common, "gp_seed": s, "test_seed": test_seed}
+        for m, conf in (("nominal", None), ("robust-grid", grid_conf), ("robust-random", robust.to_json(rand))):
+            etasks.append({**base, "method": m, "sim_spec": "none", "configurations": conf, "test_in": reals})
+            keys.append((m, None, s))
+        for r in reals:
+            d = diags[r["key"]]
+            draws = robust.diagnosis_draws(d, st["diag_n"], a.seed, spec=f"diagnosis of {r['key']}")
+            etasks.append({**base, "method": "corrected", "sim_spec": d["spec"], "configurations": None, "test_in": [r]})
+            keys.append(("corrected", r["key"], s))
+            etasks.append({**base, "method": "robust-diagnosis", "sim_spec": "none",
+                           "configurations": [[{"effect": e.name, **e.magnitudes()} for e in c] for c in draws],
+                           "test_in": [r]})
+            keys.append(("robust-diagnosis", r["key"], s))
+    eres = runner.run_tasks(task, etasks, cache=cache, desc="GP runs", unit="run", scheduler=scheduler,
+                            workers=a.workers, weight=lambda t: 1 if t["configurations"] is None else len(t["configurations"]))
+    elapsed = time.perf_counter() - t0
+    runs = {}
+    for (m, rk, s), res in zip(keys, eres):
+        for r in reals if rk is None else [next(x for x in reals if x["key"] == rk)]:
+            runs[(m, r["key"], gp_seeds.index(s))] = res
+    doc = {"command": _common.command_line(),
+           "settings": {**st, "size": size, "seed": a.seed, "gp_seeds": gp_seeds, "test_runs": TEST_RUNS,
+                        "pass": PASS, "workers": a.workers, "controllers_logged": PROGS,
+                        "grid": GRID[st["grid_levels"]], "grid_configurations": len(grid_conf),
+                        "random": f"random:{st['random_n']}:{RANDOM_BODY}", "kinds": list(st["kinds"])},
+           "realities": [{**r, "diagnosis": diags[r["key"]]} for r in reals],
+           **summarise(reals, diags, runs, st),
+           "best_programs": {f"{m}|{rk or '*'}|{s}": res["best"] for (m, rk, s), res in zip(keys, eres)},
+           "elapsed_s": elapsed,
+           "timing": {m: float(np.median([res["evolve_s"] for (mm, _, _), res in zip(keys, eres) if mm == m]))
+                      for m in METHODS}}
+    _common.write_json(a.out / f"{name}.json", doc)
+    md = table_markdown(doc)
+    (a.out / f"{name}_table.md").write_text(md)
+    figure(doc, a.out / f"{name}.png")
+    print(md)
+    print(f"elapsed {elapsed:.0f} s")
+    return 0
+
+
+def argparse_suppress():
+    import argparse
+    return argparse.SUPPRESS
+
+
+def table_markdown(doc: dict) -> str:
+    """Seed 003's form: each controller set (rows) across each pseudo-reality (columns)."""
+    reals = doc["realities"]
+    head = "| controller set | " + " | ".join(f"{r['key']}<br>{r['diagnosis']['verdict']}" for r in reals) + \
+           " | share of (reality, run) with >= 8/10 |"
+    lines = [head, "|---|" + "---|" * (len(reals) + 1)]
+    for row in doc["table"]:
+        cells = [f"{row['cells'][r['key']]['survived']}/{row['cells'][r['key']]['tests']} "
+                 f"({row['cells'][r['key']]['runs_with_8_of_10']}/{len(row['cells'][r['key']]['per_run_survived'])})"
+                 for r in reals]
+        lines.append(f"| {row['method']} | " + " | ".join(cells) + f" | {100 * row['share_of_reality_runs_passing']:.0f} % |")
+    lines.append("")
+    lines.append("Cells: test runs survived / tests (GP runs whose best survives >= 8 of 10 / runs).")
+    lines.append("")
+    lines.append("| pseudo-reality | generator | truth | diagnosis | " +
+                 " | ".join(f"{m} vs nominal: Fisher p, run p" for m in METHODS[1:]) + " |")
+    lines.append("|---|---|---|---|" + "---|" * (len(METHODS) - 1))
+    for t in doc["per_reality"]:
+        lines.append(f"| {t['reality']} | {t['generator']} | `{t['spec']}` | {t['verdict']}: `{t['diagnosed']}` | " +
+                     " | ".join(f"{t[m]['difference']:+.2f}: {t[m]['fisher_p_pooled']:.2g}, {t[m]['permutation_p_per_run']:.2g}"
+                                for m in METHODS[1:]) + " |")
+    lines.append("")
+    lines.append("| controller set | mean survival-share difference to nominal | realities better / worse | "
+                 "paired permutation p |")
+    lines.append("|---|---|---|---|")
+    for m, v in doc["across_realities"].items():
+        lines.append(f"| {m} | {v['mean_difference_in_survival_share']:+.3f} | {v['realities_better']} / "
+                     f"{v['realities_worse']} | {v['paired_permutation_p']:.3g} |")
+    return "\n".join(lines) + "\n"
+
+
+def figure(doc: dict, path: Path) -> None:
+    from gprobot import plot
+    plt = plot.plt
+    reals = doc["realities"]
+    M = np.array([[row["cells"][r["key"]]["survived"] / row["cells"][r["key"]]["tests"] for r in reals]
+                  for row in doc["table"]])
+    fig, ax = plt.subplots(figsize=(1.4 + 1.1 * len(reals), 3.4))
+    im = ax.imshow(100 * M, vmin=0, vmax=100, cmap="RdYlGn", aspect="auto")
+    for i, row in enumerate(doc["table"]):
+        for j, r in enumerate(reals):
+            c = row["cells"][r["key"]]
+            ax.text(j, i, f"{c['survived']}/{c['tests']}\n({c['runs_with_8_of_10']} run{'s' if c['runs_with_8_of_10'] != 1 else ''} 8/10)",
+                    ha="center", va="center", fontsize=6)
+    ax.set_yticks(range(len(doc["table"])), [row["method"] for row in doc["table"]], fontsize=7)
+    ax.set_xticks(range(len(reals)), [f"{r['key']}\n{r['diagnosis']['verdict']}" for r in reals], fontsize=6)
+    st = doc["settings"]
+    ax.set_title(f"test runs survived in each pseudo-reality ({st['seeds']} GP runs x {TEST_RUNS} tests; pop "
+                 f"{st['population']}, {st['generations']} gen, {st['time_limit_s']:.0f} s cases)", fontsize=7)
+    fig.colorbar(im, ax=ax, label="% survived")
+    fig.tight_layout()
+    plot.save(fig, path)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
