@@ -93,8 +93,23 @@ def test_sampling_is_deterministic_in_its_seed_whatever_the_chunking():
     assert np.array_equal(a.raw, b.raw) and np.array_equal(a.reason, b.reason)
     assert not np.array_equal(a.population.codes, c.population.codes)
     assert a.population.depths().min() >= 1 and a.population.depths().max() <= 6
-    # strict success is spec success minus the circlers
-    assert np.all(a.success_strict <= a.success)
+    # strict success is spec success minus the circlers (R_s above CIRCLING_RS in some case),
+    # and this sample holds both kinds, so each side of the rule is exercised
+    from gprobot.fitness import CIRCLING_RS
+    circler = np.any(a.rs > CIRCLING_RS, axis=1)
+    assert np.any(a.success & circler) and np.any(a.success & ~circler)
+    assert np.array_equal(a.success_strict, a.success & ~circler)
+
+
+def test_strict_success_tells_a_circler_from_the_papers_best():
+    from gprobot import tree
+    from gprobot.fitness import CIRCLING_RS, strict_success
+    from gprobot.sim.simulator import Simulator
+    res = Simulator("corridor", cases=3, threads=1).evaluate_cases(
+        tree.Population.from_sexprs(["TL", "(IFLTE FR FL TL TR)"]))
+    assert res.success.tolist() == [True, True]          # both survive every case ...
+    assert res.unbalanced_turning[0].min() > 0.99 > CIRCLING_RS  # ... TL by turning left all the time
+    assert strict_success(res.success, res.unbalanced_turning).tolist() == [False, True]
 
 
 def test_sample_command_json(capsys):
