@@ -32,7 +32,7 @@ import numpy as np
 
 from .config import FITNESS_FUNCTIONS, RobotConfig
 
-if TYPE_CHECKING:                       # only for the annotation: tree is light, but keep this module a leaf
+if TYPE_CHECKING:                       # for the annotation only: this module imports no more than config
     from .tree import Population
 
 #: the int codes of the fitness functions inside compiled code (``kind``)
