@@ -89,7 +89,10 @@ def main(argv=None) -> int:
                 break
             if left is not None:
                 wait = left if wait is None else min(wait, left)
-            proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            # SIGINT back to its default in the child: a shell starts background jobs with it ignored,
+            # and then the operator's Ctrl-C would never reach gprobot
+            proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                    preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
             t_start = time.monotonic()
             try:
                 proc.wait(timeout=wait)
