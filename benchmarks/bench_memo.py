@@ -23,6 +23,15 @@ import time
 from machine import cpu_name
 
 
+def _status_mb(key: str) -> float:
+    """A memory figure of this process from /proc/self/status (MB)."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(key + ":"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
 def one(mode: str, generations: int, seed: int, threads: int | None) -> dict:
     import numpy as np
 
@@ -31,6 +40,7 @@ def one(mode: str, generations: int, seed: int, threads: int | None) -> dict:
     from gprobot.sim.simulator import Simulator
     Simulator("corridor", 3, memo=(mode == "memo"), threads=threads).evaluate_cases(
         tree.Population.from_sexprs(["TL", "(IFLTE FR FL TL TR)"]))          # JIT warm-up
+    rss_warm = _status_mb("VmRSS")
     sim = Simulator("corridor", 3, memo=(mode == "memo"), threads=threads)
     gens = []
     inner = sim.evaluate_cases
@@ -50,12 +60,13 @@ def one(mode: str, generations: int, seed: int, threads: int | None) -> dict:
         return res
 
     sim.evaluate_cases = counted
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res = evolve.run(GPConfig(generations=generations), sim, seed=seed)
-    wall = time.perf_counter() - t0
-    out = {"mode": mode, "wall_s": wall, "best": res.best_program, "best_raw": float(res.best_raw),
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    out = {"mode": mode, "wall_s": wall, "cpu_s": cpu, "load_end": os.getloadavg()[0], "best": res.best_program, "best_raw": float(res.best_raw),
            "history": [h.get("best_adjusted") for h in res.history], "generations": gens,
-           "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+           "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+           "rss_after_warmup_mb": rss_warm, "rss_end_mb": _status_mb("VmRSS")}
     if sim.memo:
         out["table_mb"] = sim.memo_table().nbytes / 1e6
     return out
@@ -81,7 +92,8 @@ def main() -> None:
         r = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.splitlines()[-1])
         results.append(r)
         g = r["generations"]
-        print(f"{mode:5s}: {r['wall_s']:.1f} s wall, peak RSS {r['peak_rss_mb']:.0f} MB, "
+        print(f"{mode:5s}: {r['wall_s']:.1f} s wall, {r['cpu_s']:.1f} s CPU, peak RSS {r['peak_rss_mb']:.0f} MB (JIT included; "
+              f"RSS {r['rss_after_warmup_mb']:.0f} MB after the warm-up, {r['rss_end_mb']:.0f} MB at the end), "
               f"{sum(x['programs'] for x in g)} programs simulated, "
               f"{sum(x['case_periods'] for x in g) / 1e6:.2f} M case periods"
               + (f", {sum(x['simulated'] for x in g) / 1e6:.3f} M periods simulated, "
