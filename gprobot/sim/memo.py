@@ -146,16 +146,95 @@ def _finish_node(m, world, pose, k, rot, c, post, rays, rp, fx, seed, case_key, 
         red[m, j] = rbuf[j]
 
 
+# walker state of one (program, case) job: wf = ref pose x, y, heading, ref command, ref rotation
+# sum; wi = cycle skipping still on, ref step, Brent power (kernel.run_case's variables)
+W_REF_ROT = 4
+W_SKIP, W_REF_K, W_POWER = 0, 1, 2
+
+
+@numba.njit(cache=True, nogil=True)
+def _walk(codes, spans, start, node, wf, wi, turn_rate, child, kstep, rotn, posen, status, flags, red,
+          sonar, frames, saved):
+    """Follow the program through the table from ``node`` until the case ends or a state is
+    missing.  Returns ``(node, c, turn, look-ups)``: c = -1 when the case ended at ``node``,
+    else the command whose child is missing (``turn`` its value).  Updates the walker state."""
+    looks = 0
+    while status[node] == ALIVE:
+        expand(red[node], sonar)
+        turn, _ = interpreter.execute(codes, spans, start, sonar, _cmd_value(flags[node] & 3, turn_rate),
+                                      turn_rate, frames, saved)
+        c = _cmd_index(turn)
+        looks += 1
+        nxt = child[node, c]
+        if nxt < 0:
+            return node, c, turn, looks
+        node = nxt
+        if wi[W_SKIP]:                           # replay Brent's bookkeeping of run_case
+            if flags[nxt] & POST_JUMP:
+                wi[W_SKIP] = 0
+            elif kstep[nxt] - wi[W_REF_K] == wi[W_POWER]:
+                wf[0] = posen[nxt, 0]
+                wf[1] = posen[nxt, 1]
+                wf[2] = posen[nxt, 2]
+                wf[3] = _cmd_value(c, turn_rate)
+                wf[W_REF_ROT] = rotn[nxt]
+                wi[W_REF_K] = kstep[nxt]
+                wi[W_POWER] *= 2
+    return node, -1, 0.0, looks
+
+
+@numba.njit(cache=True, nogil=True)
+def _result(i, node, dt, kind, t_limit, turn_rate, kstep, rotn, status, survival, rotation, reason, raw):
+    s = kstep[node] * dt
+    survival[i] = s
+    rotation[i] = rotn[node]
+    reason[i] = status[node]
+    raw[i] = case_raw_fitness(s, rotn[node], kind, t_limit, turn_rate)
+
+
+@numba.njit(cache=True, parallel=True)
+def memo_walk_population(codes, spans, offsets, rp, child, kstep, rotn, posen, status, flags, red, nn,
+                         survival, rotation, reason, raw, kind, jnode, wf, wi, looks):
+    """Phase 1, every (program, case) in parallel, reading the tables only: a job whose
+    case ends inside the table gets its result (``jnode`` = -1); the others keep the node
+    of their first missing state and their walker state for phase 2."""
+    n = offsets.shape[0] - 1
+    n_cases = nn.shape[0]
+    dt = rp[kernel.RP_DT]
+    turn_rate = rp[kernel.RP_TURN_RATE]
+    t_limit = rp[kernel.RP_T_LIMIT]
+    for job in prange(n * n_cases):
+        i = job // n_cases
+        c = job % n_cases
+        jnode[i, c] = 0
+        if nn[c, 0] == 0:
+            continue
+        size = offsets[i + 1] - offsets[i]
+        frames = np.empty(size + 1, dtype=np.int64)
+        saved = np.empty(size + 1)
+        sonar = np.empty(24)
+        node, cmd, _, lk = _walk(codes, spans, offsets[i], 0, wf[i, c], wi[i, c], turn_rate, child[c],
+                                 kstep[c], rotn[c], posen[c], status[c], flags[c], red[c], sonar, frames, saved)
+        if cmd < 0:
+            jnode[i, c] = -1
+            looks[i, c] = lk
+            _result(i, node, dt, kind, t_limit, turn_rate, kstep[c], rotn[c], status[c],
+                    survival[:, c], rotation[:, c], reason[:, c], raw[:, c])
+        else:
+            jnode[i, c] = node
+            looks[i, c] = lk - 1                 # phase 2 looks this one up again
+
+
 @numba.njit(cache=True, nogil=True)
 def memo_case(codes, spans, offsets, lo, world, pose0, rp, bearings, fx, seed, case_key, kind,
               child, kstep, rotn, posen, status, flags, red, aux, nn,
-              survival, rotation, reason, raw, counts):
-    """Evaluate programs ``lo..n-1`` in one fitness case through its memo table.
+              survival, rotation, reason, raw, counts, jnode, wf, wi):
+    """Phase 2 in one fitness case: programs ``lo..n-1`` with ``jnode[i] >= 0`` walk on from
+    there (walker state ``wf[i]``, ``wi[i]``) and simulate what is missing, adding nodes.
 
-    Fills ``survival[i]`` etc.; ``counts`` += (table look-ups, periods simulated, look-ups
-    that missed).  Returns the first program not done: n when all are, else the one that
-    found the table full (its partial nodes are valid; the caller makes room and calls
-    again from there).
+    ``counts`` += (table look-ups, periods simulated, look-ups that missed).  Returns the
+    first program not done: n when all are, else the one that found the table full (the
+    caller empties the table and calls again from there with the jobs reset to the root).
     """
     n = offsets.shape[0] - 1
     cap = child.shape[0]
@@ -164,7 +243,6 @@ def memo_case(codes, spans, offsets, lo, world, pose0, rp, bearings, fx, seed, c
     turn_rate = rp[kernel.RP_TURN_RATE]
     speed = rp[kernel.RP_SPEED]
     t_limit = rp[kernel.RP_T_LIMIT]
-    memoryless = kernel.memoryless(fx)
     has_aux = aux.shape[1] > 0
     rays = kernel.ray_table(bearings, rp, fx)
     nb = bearings.shape[0]
@@ -176,7 +254,6 @@ def memo_case(codes, spans, offsets, lo, world, pose0, rp, bearings, fx, seed, c
     queue = np.zeros((q, 2))
     act = np.zeros(2)
     pose = np.empty(3)
-    ref = np.empty(4)
     maxsize = 1
     for i in range(lo, n):
         maxsize = max(maxsize, offsets[i + 1] - offsets[i])
@@ -194,38 +271,16 @@ def memo_case(codes, spans, offsets, lo, world, pose0, rp, bearings, fx, seed, c
                      act, queue, has_aux, n_steps, kstep, rotn, posen, status, flags, red, aux, rbuf)
         counts[1] += 1
     for i in range(lo, n):
+        if jnode[i] < 0:
+            continue
         start = offsets[i]
-        node = 0
-        skip = memoryless
-        ref[0] = posen[0, 0]
-        ref[1] = posen[0, 1]
-        ref[2] = posen[0, 2]
-        ref[3] = 0.0
-        ref_k = 0
-        ref_rot = 0.0
-        power = 1
-        full = False
-        while status[node] == ALIVE:
-            expand(red[node], sonar)
-            turn, _ = interpreter.execute(codes, spans, start, sonar, _cmd_value(flags[node] & 3, turn_rate),
-                                          turn_rate, frames, saved)
-            c = _cmd_index(turn)
-            nxt = child[node, c]
-            counts[0] += 1
-            if nxt >= 0:
-                node = nxt
-                if skip:                         # replay Brent's bookkeeping of run_case
-                    if flags[nxt] & POST_JUMP:
-                        skip = False
-                    elif kstep[nxt] - ref_k == power:
-                        ref[0] = posen[nxt, 0]
-                        ref[1] = posen[nxt, 1]
-                        ref[2] = posen[nxt, 2]
-                        ref[3] = _cmd_value(c, turn_rate)
-                        ref_k = kstep[nxt]
-                        ref_rot = rotn[nxt]
-                        power *= 2
-                continue
+        ref = wf[i, :4]
+        wfi = wf[i]
+        wii = wi[i]
+        node, c, turn, lk = _walk(codes, spans, start, jnode[i], wfi, wii, turn_rate, child, kstep, rotn,
+                                  posen, status, flags, red, sonar, frames, saved)
+        counts[0] += lk
+        if c >= 0:
             # a state nobody reached: simulate from `node` on, adding nodes as we go
             counts[2] += 1
             pose[0] = posen[node, 0]
@@ -242,6 +297,10 @@ def memo_case(codes, spans, offsets, lo, world, pose0, rp, bearings, fx, seed, c
                     queue[j, 1] = aux[node, 3 + 2 * j]
                 for j in range(nb):
                     readings[j] = aux[node, 2 + 2 * q + j]
+            skip = wii[W_SKIP] != 0
+            ref_k = wii[W_REF_K]
+            power = wii[W_POWER]
+            ref_rot = wfi[W_REF_ROT]
             parent = node
             while True:
                 kernel.actuate(turn, speed, k, rp, fx, queue, act)
@@ -264,8 +323,7 @@ def memo_case(codes, spans, offsets, lo, world, pose0, rp, bearings, fx, seed, c
                         power *= 2
                 m = _alloc(child, nn, cap)
                 if m < 0:
-                    full = True
-                    break
+                    return i
                 child[parent, c] = m
                 _finish_node(m, world, pose, k, rot, c, post, rays, rp, fx, seed, case_key, readings,
                              scratch, act, queue, has_aux, n_steps, kstep, rotn, posen, status, flags,
@@ -279,28 +337,21 @@ def memo_case(codes, spans, offsets, lo, world, pose0, rp, bearings, fx, seed, c
                 c = _cmd_index(turn)
                 parent = m
             node = m
-            break
-        if full:
-            return i
-        s = kstep[node] * dt
-        survival[i] = s
-        rotation[i] = rotn[node]
-        reason[i] = status[node]
-        raw[i] = case_raw_fitness(s, rotn[node], kind, t_limit, turn_rate)
+        _result(i, node, dt, kind, t_limit, turn_rate, kstep, rotn, status, survival, rotation, reason, raw)
     return n
 
 
 @numba.njit(cache=True, parallel=True)
 def memo_population(codes, spans, offsets, lo, world, starts, rp, bearings, fx, seed, kind,
                     child, kstep, rotn, posen, status, flags, red, aux, nn,
-                    survival, rotation, reason, raw, counts, done):
-    """Every case in parallel (each thread owns its case's table); ``done[c]`` as memo_case returns."""
+                    survival, rotation, reason, raw, counts, done, jnode, wf, wi):
+    """Phase 2, the cases in parallel (a thread owns its case's table); ``done[c]`` as memo_case."""
     for c in prange(starts.shape[0]):
         if lo[c] < offsets.shape[0] - 1:
             done[c] = memo_case(codes, spans, offsets, lo[c], world, starts[c], rp, bearings, fx, seed, c,
                                 kind, child[c], kstep[c], rotn[c], posen[c], status[c], flags[c], red[c],
                                 aux[c], nn[c], survival[:, c], rotation[:, c], reason[:, c], raw[:, c],
-                                counts[c])
+                                counts[c], jnode[:, c], wf[:, c], wi[:, c])
         else:
             done[c] = lo[c]
 
@@ -367,22 +418,44 @@ class MemoTable:
 
     def evaluate(self, population, world_arrays, starts, rp, bearings, fx, seed, kind,
                  survival, rotation, reason, raw) -> None:
-        """Fill the (n, C) outputs for ``population``, growing or emptying tables as needed."""
-        n = len(population)
-        lo = np.zeros(self.n_cases, dtype=np.int64)
-        done = np.zeros(self.n_cases, dtype=np.int64)
+        """Fill the (n, C) outputs for ``population``: phase 1 walks every job in parallel,
+        phase 2 simulates what is missing case by case, emptying full tables."""
+        n, nc = len(population), self.n_cases
+        jnode = np.zeros((n, nc), dtype=np.int64)
+        wf = np.zeros((n, nc, 5))
+        wi = np.zeros((n, nc, 3), dtype=np.int64)
+
+        def to_root(c, rows):
+            wf[rows, c, :3] = starts[c]
+            wf[rows, c, 3:] = 0.0
+            wi[rows, c, W_SKIP] = int(kernel.memoryless(fx))
+            wi[rows, c, W_REF_K] = 0
+            wi[rows, c, W_POWER] = 1
+
+        for c in range(nc):
+            to_root(c, slice(None))
+        looks = np.zeros((n, nc), dtype=np.int64)
+        memo_walk_population(population.codes, population.spans, population.offsets, rp, self.child,
+                             self.kstep, self.rotn, self.posen, self.status, self.flags, self.red, self.nn,
+                             survival, rotation, reason, raw, kind, jnode, wf, wi, looks)
+        self.counts[:, 0] += looks.sum(axis=0)
+        lo = np.zeros(nc, dtype=np.int64)
+        done = np.zeros(nc, dtype=np.int64)
         while True:
             before = self.nn[:, 0].copy()
             memo_population(population.codes, population.spans, population.offsets, lo, world_arrays, starts,
                             rp, bearings, fx, seed, kind, self.child, self.kstep, self.rotn, self.posen,
                             self.status, self.flags, self.red, self.aux, self.nn, survival, rotation, reason,
-                            raw, self.counts, done)
-            full = [c for c in range(self.n_cases) if done[c] < n]
+                            raw, self.counts, done, jnode, wf, wi)
+            full = [c for c in range(nc) if done[c] < n]
             if not full:
                 return
             if any(done[c] == lo[c] and before[c] <= 1 for c in full):
                 raise RuntimeError("the memo node budget cannot hold one fitness case")
             lo[:] = done
-            for c in full:                       # empty the full tables and go on from there
+            for c in full:          # empty the full table; its pending jobs start again at the root
                 self.nn[c, 0] = 0
                 self.evictions += 1
+                rows = np.arange(done[c], n)[jnode[done[c]:, c] >= 0]
+                jnode[rows, c] = 0
+                to_root(c, rows)
