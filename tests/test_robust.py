@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from gprobot import cli, evolve, robust
-from gprobot.config import GPConfig, RobotConfig
+from gprobot.config import RobotConfig
 from gprobot.errors import UsageError
 from gprobot.sim import effects as fx
 from gprobot.sim.simulator import Simulator
@@ -175,16 +175,39 @@ def test_a_configuration_overrides_the_base_effect_of_the_same_name():
 
 
 # --------------------------------------------------------------------------- runs
-def _run(threads, seed=7):
-    cs = robust.parse("random:3:latency:latency_s=0..0.8;turn_gain:gain=0.7..1.3", seed=seed)
-    rf = robust.RobustFitness(cs, "q0.25", "corridor", cases=2, robot=SHORT, seed=seed, threads=threads)
-    return evolve.run(GPConfig(population=12, generations=3, fitness_cases=2), rf, seed)
+_THREADS_SCRIPT = """
+import json, sys
+import numba
+assert numba.config.NUMBA_NUM_THREADS == 2, numba.config.NUMBA_NUM_THREADS
+asked = []
+_set = numba.set_num_threads
+numba.set_num_threads = lambda n: (asked.append(int(n)), _set(n))[1]
+from gprobot import evolve, robust
+from gprobot.config import GPConfig, RobotConfig
+out = {}
+for threads, seed in ((1, 7), (2, 7), (1, 8)):
+    del asked[:]
+    cs = robust.parse("random:3:latency:latency_s=0..0.8;turn_gain:gain=0.7..1.3;noise:sigma_m=0.05", seed=seed)
+    rf = robust.RobustFitness(cs, "q0.25", "corridor", cases=2, robot=RobotConfig(time_limit_s=30.0), seed=seed,
+                              threads=threads)
+    res = evolve.run(GPConfig(population=12, generations=3, fitness_cases=2, tournament_size=3), rf, seed)
+    out[f"{threads},{seed}"] = {"history": res.history, "asked": sorted(set(asked))}
+json.dump(out, sys.stdout)
+"""
 
 
 def test_same_seed_same_run_for_any_thread_count():
-    a, b = _run(1), _run(2)
-    assert a.history == b.history and a.best_program == b.best_program
-    assert _run(1, seed=8).history != a.history
+    """In a child that numba lets use 2 threads, whatever this process was limited to."""
+    import os
+    import subprocess
+    env = dict(os.environ, NUMBA_NUM_THREADS="2")
+    proc = subprocess.run([sys.executable, "-c", _THREADS_SCRIPT], env=env, capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out = json.loads(proc.stdout)
+    assert out["2,7"]["asked"] == [2] and 1 in out["1,7"]["asked"]     # really 2 threads, then 1
+    assert out["1,7"]["history"] == out["2,7"]["history"]
+    assert out["1,8"]["history"] != out["1,7"]["history"]
 
 
 def run_cli(*args):
