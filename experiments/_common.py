@@ -5,23 +5,22 @@
   generation, so an identical program always gets identical results: copies made by
   reproduction, or crossovers that swap identical subtrees, are not simulated twice) and
   the per-individual extras the scripts need (survival, R_s, both success criteria).
-* :func:`run_gp_job`: one GP run as a picklable job for a process pool, returning a
-  JSON-able summary.
-* small exact statistics (Wilson and Clopper-Pearson intervals, Fisher's exact test)
-  written with :func:`math.comb`, because scipy is not installed.
+* :func:`run_gp_job`: one GP run as a task (a JSON-able dict of inputs -> a JSON-able
+  summary), and :func:`run_jobs`, which runs a list of such tasks on Dask through
+  :mod:`gprobot.runner` (one cached file per finished task).
+* the statistics the scripts report (Wilson and Clopper-Pearson intervals, Fisher's exact
+  test), from ``scipy.stats``.
 * argument parsing and JSON output shared by every script.
 """
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import platform
 import subprocess
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import replace
 from pathlib import Path
 from typing import Callable, Sequence
@@ -35,7 +34,7 @@ if str(ROOT) not in sys.path:          # run as `python experiments/x.py` from a
 FIGURES = ROOT / "figures"
 INDIVIDUALS = Path(__file__).resolve().parent / "individuals"
 
-from gprobot.sampling import CIRCLING_RS  # noqa: E402  (one definition: R_s above it = circler)
+from gprobot.fitness import CIRCLING_RS, strict_success  # noqa: E402  (one definition of a circler)
 
 
 # --------------------------------------------------------------------------- fitness seam
@@ -81,7 +80,7 @@ class CaseFitness:
         from gprobot.evolve import FitnessResult
         survival, reason, raw_case, rs = self.evaluate(population)
         success = np.all(reason == 0, axis=1)
-        strict = success & np.all(rs <= CIRCLING_RS, axis=1)
+        strict = strict_success(success, rs)
         return FitnessResult(raw=raw_case.mean(axis=1), extras={
             "survival_s": survival.mean(axis=1), "min_survival_s": survival.min(axis=1),
             "rs": rs.mean(axis=1), "max_rs": rs.max(axis=1),
@@ -105,7 +104,7 @@ def describe_program(sim, program: str) -> dict:
         "rs": [float(x) for x in rs],
         "raw_case": [float(x) for x in res.raw_case[0]],
         "success": success,
-        "success_strict": bool(success and np.all(rs <= CIRCLING_RS)),
+        "success_strict": bool(strict_success(success, rs)),
     }
 
 
@@ -137,10 +136,12 @@ def code_fingerprint() -> str:
     if _FINGERPRINT is None:
         import hashlib
         import gprobot.sim.simulator  # noqa: F401  (import first, then hash what was imported)
+        # the checkout this process imported gprobot from (on a cluster: the worker's own)
+        root = Path(gprobot.sim.simulator.__file__).resolve().parents[2]
         h = hashlib.sha256()
         for pattern in _CODE_FILES:
-            for f in sorted(ROOT.glob(pattern)):
-                h.update(f.relative_to(ROOT).as_posix().encode())
+            for f in sorted(root.glob(pattern)):
+                h.update(f.relative_to(root).as_posix().encode())
                 h.update(f.read_bytes())
         _FINGERPRINT = h.hexdigest()[:16]
     return _FINGERPRINT
@@ -177,118 +178,62 @@ def run_gp_job(job: dict) -> dict:
     }
 
 
-def run_jobs(jobs: Sequence[dict], workers: int, cache_dir: Path | None, desc: str,
-             fn: Callable[[dict], dict] = run_gp_job, key: Callable[[dict], str] | None = None) -> list[dict]:
-    """Run jobs in a process pool with a progress bar; finished jobs are cached as JSON.
+def gp_job_key(job: dict) -> str:
+    """The cache file name of a GP run (as the committed caches under figures/runs/ use)."""
+    return (f"{job['world']}_{job['fitness']}_c{job['cases']}_p{job['population']}"
+            f"_g{job['generations']}_t{job.get('time_limit_s') or 300}_s{job['seed']}")
 
-    A job whose cache file exists is not run again (so a stopped full run resumes where it
-    was); results come back in job order.
+
+def run_jobs(jobs: Sequence[dict], workers: int | None, cache_dir: Path | None, desc: str,
+             fn: Callable[[dict], dict] = run_gp_job, key: Callable[[dict], str] | None = None,
+             scheduler: str | None = None, store=None, unit: str = "run",
+             weight: Callable[[dict], int] | None = None) -> list:
+    """Run independent jobs on Dask (:func:`gprobot.runner.run_tasks`); results in job order.
+
+    Each job is a dict of its inputs (seeded by them); finished jobs are cached one file each
+    under ``cache_dir`` (named by ``key``, default :func:`gp_job_key` for GP runs), so a stopped full run
+    resumes where it was.  ``workers``: processes of the local cluster (None: one per core);
+    ``scheduler``: an existing cluster's address (or ``$GPROBOT_SCHEDULER``), or ``inline``.
+    One numba thread per job.  A failing job is reported with its inputs after the others.
     """
-    from tqdm import tqdm
-    key = key or (lambda j: f"{j['world']}_{j['fitness']}_c{j['cases']}_p{j['population']}"
-                            f"_g{j['generations']}_t{j.get('time_limit_s') or 300}_s{j['seed']}")
-    results: dict[int, dict] = {}
-    todo = []
-    for i, j in enumerate(jobs):
-        path = cache_dir / f"{key(j)}.json" if cache_dir is not None else None
-        if path is not None and path.exists():
-            results[i] = json.loads(path.read_text())
-        else:
-            todo.append((i, j, path))
-    bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc=desc, unit="run", file=sys.stderr)
+    from gprobot import runner
+    key = key or (gp_job_key if fn is run_gp_job else runner.task_key)
+    return runner.run_tasks(fn, jobs, cache=cache_dir, key=key, store=store or runner.JSON,
+                            desc=desc, unit=unit, weight=weight, scheduler=scheduler, workers=workers,
+                            threads=1)
 
-    def done(i, path, r):
-        results[i] = r
-        if path is not None:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(".tmp")
-            tmp.write_text(json.dumps(r))
-            os.replace(tmp, path)
-        bar.update(1)
 
-    if workers <= 1 or len(todo) <= 1:
-        for i, j, path in todo:
-            done(i, path, fn(j))
-    else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            futs = {pool.submit(fn, j): (i, path) for i, j, path in todo}
-            for f in as_completed(futs):
-                i, path = futs[f]
-                done(i, path, f.result())
-    bar.close()
-    return [results[i] for i in range(len(jobs))]
+def cached_results(jobs: Sequence[dict], cache_dir: Path, key: Callable[[dict], str] | None = None,
+                   store=None) -> list:
+    """The cached results of the jobs that have finished (for ``--no-run``), in job order."""
+    from gprobot import runner
+    got = runner.load_cached(jobs, cache_dir, key=key or gp_job_key, store=store or runner.JSON)
+    return [r for r in got if r is not None]
 
 
 # --------------------------------------------------------------------------- statistics
-def wilson(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
-    """Wilson score 95 % interval for k successes in n trials."""
+def wilson(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval for k successes in n trials (scipy's ``binomtest``)."""
     if n == 0:
         return (0.0, 1.0)
-    p = k / n
-    den = 1 + z * z / n
-    mid = (p + z * z / (2 * n)) / den
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return (max(0.0, mid - half), min(1.0, mid + half))
-
-
-def _log_comb(n: int, k: int) -> float:
-    return math.lgamma(n + 1) - math.lgamma(k + 1) - math.lgamma(n - k + 1)
-
-
-def _binom_cdf(k: int, n: int, p: float) -> float:
-    """P(X <= k), X ~ Binomial(n, p), summed in log space (n may be 75,000)."""
-    if p <= 0.0:
-        return 1.0
-    if p >= 1.0:
-        return 1.0 if k >= n else 0.0
-    lp, lq = math.log(p), math.log1p(-p)
-    return min(1.0, sum(math.exp(_log_comb(n, i) + i * lp + (n - i) * lq) for i in range(0, k + 1)))
+    from scipy.stats import binomtest
+    ci = binomtest(int(k), int(n)).proportion_ci(confidence, method="wilson")
+    return (max(0.0, float(ci.low)), min(1.0, float(ci.high)))
 
 
 def clopper_pearson(k: int, n: int, alpha: float = 0.05) -> tuple[float, float]:
-    """Exact (Clopper-Pearson) interval, by bisection on the binomial tails."""
+    """Exact (Clopper-Pearson) interval for k successes in n trials (scipy's ``binomtest``)."""
     if n == 0:
         return (0.0, 1.0)
-    lower = 0.0 if k == 0 else _bisect_increasing(lambda p: 1 - _binom_cdf(k - 1, n, p), alpha / 2)
-    upper = 1.0 if k == n else _bisect_decreasing(lambda p: _binom_cdf(k, n, p), alpha / 2)
-    return (lower, upper)
-
-
-def _bisect_increasing(f, target):
-    """p with f(p) = target for f increasing in p on [0, 1]."""
-    lo, hi = 0.0, 1.0
-    for _ in range(100):
-        mid = (lo + hi) / 2
-        if f(mid) < target:
-            lo = mid
-        else:
-            hi = mid
-    return (lo + hi) / 2
-
-
-def _bisect_decreasing(f, target):
-    lo, hi = 0.0, 1.0
-    for _ in range(100):
-        mid = (lo + hi) / 2
-        if f(mid) > target:
-            lo = mid
-        else:
-            hi = mid
-    return (lo + hi) / 2
+    from scipy.stats import binomtest
+    ci = binomtest(int(k), int(n)).proportion_ci(1.0 - alpha, method="exact")
+    return (float(ci.low), float(ci.high))
 
 
 def fisher_exact(a: int, b: int, c: int, d: int) -> float:
-    """Two-sided Fisher exact p-value for the 2x2 table [[a, b], [c, d]].
-
-    Sums the hypergeometric probabilities of all tables with the same margins that are
-    no more likely than the observed one (the usual two-sided definition).
-    """
-    r1, c1, n = a + b, a + c, a + b + c + d
-    def logp(x):
-        return _log_comb(c1, x) + _log_comb(n - c1, r1 - x) - _log_comb(n, r1)
-    lp_obs = logp(a)
-    lo, hi = max(0, r1 - (n - c1)), min(r1, c1)
-    return min(1.0, sum(math.exp(logp(x)) for x in range(lo, hi + 1) if logp(x) <= lp_obs + 1e-7))
+    """Two-sided Fisher exact p-value for the 2x2 table [[a, b], [c, d]] (scipy)."""
+    from scipy.stats import fisher_exact as fisher
+    return float(fisher([[int(a), int(b)], [int(c), int(d)]], alternative="two-sided").pvalue)
 
 
 def count_summary(k: int, n: int, paper_k: int | None = None, paper_n: int | None = None) -> dict:
@@ -302,14 +247,34 @@ def count_summary(k: int, n: int, paper_k: int | None = None, paper_n: int | Non
 
 
 # --------------------------------------------------------------------------- CLI + output
-def parser(description: str) -> argparse.ArgumentParser:
+def parser(description: str, cluster: bool = False) -> argparse.ArgumentParser:
+    """The options every script shares; ``cluster=True`` for scripts that run on
+    :mod:`gprobot.runner` (``--workers`` then sizes the local Dask cluster, and
+    ``--scheduler`` names an existing one)."""
     p = argparse.ArgumentParser(description=description)
     p.add_argument("--seed", type=int, default=1, help="base seed (run r uses seed + r); default 1")
     p.add_argument("--quick", action="store_true",
-                   help="tiny smoke-test settings (CI); the numbers mean nothing")
-    p.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
+                   help="tiny smoke-test settings (CI); the numbers mean nothing; writes *_quick files")
+    if cluster:
+        p.add_argument("--workers", type=_positive_int, default=None,
+                       help="worker processes of the local Dask cluster (default: one per core)")
+        p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                       help="run on an existing Dask cluster (tcp://HOST:PORT; default $GPROBOT_SCHEDULER, "
+                            "else a local cluster; 'inline': in this process, no Dask); docs/cluster.md")
+    else:
+        p.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
     p.add_argument("--out", type=Path, default=FIGURES, help="output folder (default figures/)")
     return p
+
+
+def _positive_int(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return n
 
 
 def environment_info() -> dict:

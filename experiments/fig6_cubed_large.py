@@ -7,7 +7,8 @@ paths and the adjusted fitness per generation.  We report the best-of-run indivi
 (the 3 fitness cases and the other start poses), its size, whether it is successful, how it
 turns (fractions of time turning left / right, direction switches per minute), and the best and
 mean adjusted fitness per generation.  ``--runs R`` runs seeds ``--seed .. --seed+R-1`` (the
-paper shows one run) and plots the best of them; every run is listed in the JSON.
+paper shows one run) and plots the best of them; every run is listed in the JSON.  The runs
+are independent tasks on Dask (``gprobot.runner``, ``--scheduler``), cached one file each.
 
     python experiments/fig6_cubed_large.py [--quick] [--seed 1] [--runs 1]
 """
@@ -26,7 +27,7 @@ PAPER = {"size": 131, "behaviour": "keeps turning right and left, to see the thi
 
 
 def main(argv=None) -> int:
-    p = C.parser(__doc__.splitlines()[0])
+    p = C.parser(__doc__.splitlines()[0], cluster=True)
     p.add_argument("--runs", type=int, default=1, help="independent runs (paper: 1)")
     p.add_argument("--cache", type=Path, default=None, help="per-run JSON cache (default OUT/runs/fig6)")
     args = p.parse_args(argv)
@@ -37,7 +38,7 @@ def main(argv=None) -> int:
     jobs = [dict(seed=args.seed + r, world="large", cases=3, fitness="cubed", population=pop,
                  generations=gens, time_limit_s=tlim) for r in range(args.runs)]
     t0 = time.perf_counter()
-    results = C.run_jobs(jobs, args.workers, cache, desc="fig6 GP runs")
+    results = C.run_jobs(jobs, args.workers, cache, desc="fig6 GP runs", scheduler=args.scheduler)
     wall = time.perf_counter() - t0
 
     from gprobot.config import RobotConfig

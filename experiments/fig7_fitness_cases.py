@@ -9,6 +9,8 @@ individual of all 20 three-case runs: (IFLTE FR FL TL TR).
 Run r (all three case counts) uses seed ``--seed + r``, so the three case counts start from
 the same initial populations (a paired design).  Each finished run is cached as JSON under
 ``--cache``; a stopped full run resumes, and ``--no-run`` aggregates whatever is cached.
+The runs are independent tasks on Dask (``gprobot.runner``): a local cluster by default,
+``--scheduler tcp://HOST:PORT`` for an existing one (``docs/cluster.md``).
 
     python experiments/fig7_fitness_cases.py            # full: 60 runs (hours on 2 cores)
     python experiments/fig7_fitness_cases.py --quick    # CI smoke test
@@ -30,7 +32,7 @@ CASES = (1, 2, 3)
 
 
 def main(argv=None) -> int:
-    p = C.parser(__doc__.splitlines()[0])
+    p = C.parser(__doc__.splitlines()[0], cluster=True)
     p.add_argument("--runs", type=int, default=20, help="runs per fitness-case count (paper: 20)")
     p.add_argument("--cache", type=Path, default=None, help="per-run JSON cache (default OUT/runs/fig7)")
     p.add_argument("--no-run", action="store_true", help="aggregate the cached runs only")
@@ -44,14 +46,9 @@ def main(argv=None) -> int:
                  generations=gens, time_limit_s=tlim) for r in range(runs) for k in CASES]
     t0 = time.perf_counter()
     if args.no_run:
-        results = []
-        for j in jobs:
-            path = cache / f"{j['world']}_{j['fitness']}_c{j['cases']}_p{pop}_g{gens}_t{tlim or 300}_s{j['seed']}.json"
-            if path.exists():
-                import json
-                results.append(json.loads(path.read_text()))
+        results = C.cached_results(jobs, cache)
     else:
-        results = C.run_jobs(jobs, args.workers, cache, desc="fig7 GP runs")
+        results = C.run_jobs(jobs, args.workers, cache, desc="fig7 GP runs", scheduler=args.scheduler)
     wall = time.perf_counter() - t0
     doc = aggregate(results, quick, tlim)
     doc.update(command=C.command_line(), base_seed=args.seed, runs_asked=runs, wall_s=wall,

@@ -10,17 +10,16 @@ the best individuals of the evolved 3-case runs of ``fig7_fitness_cases.py``, wh
 is present.  The same sampling is ``gprobot sample -n 3750 --seeds 20``.
 
 Each seed's outcome is cached under ``--cache`` (npz); a stopped full run resumes, and
-``--no-run`` aggregates the seeds already cached.
+``--no-run`` aggregates the seeds already cached.  The seeds are independent tasks on Dask
+(``gprobot.runner``): a local cluster by default, ``--scheduler`` for an existing one.
 
     python experiments/random_sampling.py [--quick] [--seeds 20] [--workers 2]
 """
 from __future__ import annotations
 
 import json
-import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -51,12 +50,16 @@ def sample_job(job: dict) -> dict:
             "strict_programs": np.array([res.population.sexpr(int(i)) for i in strict], dtype=str)}
 
 
+def cache_key(job: dict) -> str:
+    return f"seed{job['seed']}_n{job['n']}_t{job['time_limit_s'] or 300:g}"
+
+
 def cache_path(cache: Path, job: dict) -> Path:
-    return cache / f"seed{job['seed']}_n{job['n']}_t{job['time_limit_s'] or 300:g}.npz"
+    return cache / f"{cache_key(job)}.npz"
 
 
 def main(argv=None) -> int:
-    p = C.parser(__doc__.splitlines()[0])
+    p = C.parser(__doc__.splitlines()[0], cluster=True)
     p.add_argument("--seeds", type=int, default=20, help="number of seeds of 3750 (paper: 20 = 75000)")
     p.add_argument("--cache", type=Path, default=None, help="per-seed cache (default OUT/runs/random_sampling)")
     p.add_argument("--no-run", action="store_true", help="aggregate the cached seeds only")
@@ -69,7 +72,7 @@ def main(argv=None) -> int:
     jobs = [{"seed": args.seed + s, "n": n, "time_limit_s": tlim} for s in range(k)]
     t0 = time.perf_counter()
     if not args.no_run:
-        run_seeds(jobs, cache, args.workers)
+        run_seeds(jobs, cache, args.workers, args.scheduler)
     wall = time.perf_counter() - t0
     parts = [dict(np.load(cache_path(cache, j), allow_pickle=False)) for j in jobs if cache_path(cache, j).exists()]
     if not parts:
@@ -94,37 +97,18 @@ def main(argv=None) -> int:
     return 0
 
 
-def run_seeds(jobs, cache: Path, workers: int) -> None:
-    from tqdm import tqdm
-    todo = [j for j in jobs if not cache_path(cache, j).exists()]
-    cache.mkdir(parents=True, exist_ok=True)
-    n_total = sum(j["n"] for j in jobs)
-    bar = tqdm(total=n_total, initial=n_total - sum(j["n"] for j in todo), desc="random individuals",
-               unit="ind", file=sys.stderr)
-
-    def save(job, out):
-        path = cache_path(cache, job)
-        tmp = path.with_name(path.stem + ".tmp.npz")
-        np.savez_compressed(tmp, **out)
-        os.replace(tmp, path)
-        bar.update(job["n"])
-
-    if workers <= 1 or len(todo) <= 1:
-        for j in todo:
-            save(j, sample_job(j))
-    else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            futs = {pool.submit(sample_job, j): j for j in todo}
-            for fut in as_completed(futs):
-                save(futs[fut], fut.result())
-    bar.close()
+def run_seeds(jobs, cache: Path, workers: int | None, scheduler: str | None = None) -> None:
+    """Sample the seeds not cached yet, one Dask task per seed (``gprobot.runner``)."""
+    from gprobot import runner
+    C.run_jobs(jobs, workers, cache, desc="random individuals", fn=sample_job, key=cache_key,
+               scheduler=scheduler, store=runner.NPZ, unit="ind", weight=lambda j: j["n"])
 
 
 def _counts(parts) -> dict:
     reason = np.concatenate([p["reason"] for p in parts])
     rs = np.concatenate([p["rs"] for p in parts])
     success = np.all(reason == 0, axis=1)
-    strict = success & np.all(rs <= C.CIRCLING_RS, axis=1)
+    strict = C.strict_success(success, rs)
     n = len(success)
     return {"n": n, "success": int(success.sum()), "strict": int(strict.sum()),
             "strict_at": {str(t): int((success & np.all(rs <= t, axis=1)).sum()) for t in THRESHOLDS}}
@@ -137,7 +121,7 @@ def aggregate(parts, tlim):
     pf, pa = PAPER["first"], PAPER["all"]
     data = {key: np.concatenate([p[key] for p in parts]) for key in ("sizes", "raw", "survival_s", "rs", "reason")}
     data["success"] = np.all(data["reason"] == 0, axis=1)
-    data["strict"] = data["success"] & np.all(data["rs"] <= C.CIRCLING_RS, axis=1)
+    data["strict"] = C.strict_success(data["success"], data["rs"])
     best_i = int(np.argmin(data["raw"]))
     seed_of = np.concatenate([np.full(len(p["raw"]), int(p["seed"])) for p in parts])
     best_seed = int(seed_of[best_i])

@@ -171,7 +171,8 @@ def connect(scheduler: str | None = None, workers: int | None = None, threads: i
 
     ``scheduler``: an address (``tcp://HOST:PORT``), ``"inline"``, or None: ``$GPROBOT_SCHEDULER``
     if set, else a new local cluster of ``workers`` processes (default: one per core), one
-    thread each, whose numba may start ``threads`` threads (default 1).
+    thread each.  ``threads`` (default 1) is only reported here: :func:`run_tasks` sets numba's
+    threads in each task.
     """
     address = scheduler_address(scheduler)
     if address == INLINE:
@@ -200,9 +201,11 @@ def connect(scheduler: str | None = None, workers: int | None = None, threads: i
     if n < 1:
         raise UsageError(f"workers must be at least 1, got {n}")
     t = 1 if threads is None else int(threads)
+    # numba's thread count is set per task (numba.set_num_threads in _call), not through
+    # NUMBA_NUM_THREADS: the nanny sets its env only after the worker process has started, when
+    # a script's imports may already have loaded numba, and numba refuses a changed value then
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                           dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR,
-                           env={"NUMBA_NUM_THREADS": str(t), "OMP_NUM_THREADS": "1"})
+                           dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR)
     try:
         client = Client(cluster, set_as_default=False)
         try:
@@ -231,14 +234,24 @@ def _call(fn: Callable[[Task], Any], task: Task, threads: int | None) -> Any:
 
 def _ship_by_value(fn: Callable) -> None:
     """Send a task function defined outside the installed package (a script, a test) by value,
-    so that workers on other machines need not import the module it lives in."""
+    with the modules beside its file (a script's ``_common``), so that workers on other
+    machines need only the ``gprobot`` package, not the scripts' folder on their path."""
     name = getattr(fn, "__module__", None) or "__main__"
-    if name == "__main__" or name.split(".")[0] == "gprobot":
+    if name.split(".")[0] == "gprobot":
         return
+    import cloudpickle
     mod = sys.modules.get(name)
-    if mod is not None:
-        import cloudpickle
-        cloudpickle.register_pickle_by_value(mod)
+    where = getattr(mod, "__file__", None)
+    if where is None:
+        return
+    folder = Path(where).resolve().parent
+    if {"site-packages", "dist-packages"} & set(folder.parts):
+        return                                   # an installed module: the workers have it too
+    for other in list(sys.modules.values()):
+        f = getattr(other, "__file__", None)
+        if (other is not None and f and other.__name__ not in ("__main__", "__mp_main__")
+                and other.__name__.split(".")[0] != "gprobot" and Path(f).resolve().parent == folder):
+            cloudpickle.register_pickle_by_value(other)
 
 
 def _path_for(cache, store, key: str, task: Task) -> Path | None:

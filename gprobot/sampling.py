@@ -6,7 +6,7 @@ continued with other seeds up to 75,000 and found one (its Fig. 10).  :func:`sam
 the individuals of one seed with :func:`gprobot.evolve.ramped_half_and_half` (the engine's
 own initialiser, so the baseline samples exactly what a GP run starts from) and evaluates
 them with the simulator; the CLI (``gprobot sample``) and ``experiments/random_sampling.py``
-both use it.
+both use it, one seed per task on Dask (:func:`sample_task`, :mod:`gprobot.runner`).
 
 Two notions of success are reported (``docs/results.md`` says why):
 
@@ -24,13 +24,10 @@ import numpy as np
 
 from . import evolve, tree
 from .config import RobotConfig
-
-#: R_s above this in any case marks a circler.  R_s is the net turning as a fraction of turning
-#: one way all the time; 0.5 means the robot turned one way at most half its time more than the
-#: other.  Survivors cluster at R_s ~ 1 (about 95 % of random survivors are above 0.95) with a
-#: thin spread below, so the count depends a little on the value: the experiments report the
-#: counts at 0.1 ... 0.9 as well (``docs/results.md``).
-CIRCLING_RS = 0.5
+# CIRCLING_RS (R_s above it in any case marks a circler) is defined once, in gprobot.fitness;
+# survivors cluster at R_s ~ 1 with a thin spread below, so the experiments also report the
+# counts at 0.1 ... 0.9 (docs/results.md).
+from .fitness import CIRCLING_RS, strict_success  # noqa: F401  (CIRCLING_RS re-exported)
 
 
 @dataclass(frozen=True)
@@ -57,7 +54,7 @@ class SampleResult:
 
     @property
     def success_strict(self) -> np.ndarray:
-        return self.success & np.all(self.rs <= CIRCLING_RS, axis=1)
+        return strict_success(self.success, self.rs)
 
     @property
     def sizes(self) -> np.ndarray:
@@ -121,3 +118,15 @@ def sample(n: int = 3750, seed: int = 0, world: str = "corridor", cases: int = 3
             progress(hi - lo)
     return SampleResult(int(seed), sim.world.name, fitness, pop, raw, survival, reason, rs,
                         robot.time_limit_s)
+
+
+def sample_task(task: dict) -> dict:
+    """One seed as a :mod:`gprobot.runner` task: its inputs -> :meth:`SampleResult.summary`.
+
+    task keys: n, seed, env, cases, fitness, min_depth, max_depth, effects, time_limit_s
+    (None: the default).  The result depends on these only (the seed is one of them).
+    """
+    robot = RobotConfig() if task.get("time_limit_s") is None else RobotConfig(time_limit_s=task["time_limit_s"])
+    res = sample(int(task["n"]), int(task["seed"]), task["env"], int(task["cases"]), task["fitness"],
+                 int(task["min_depth"]), int(task["max_depth"]), robot=robot, effects=task["effects"])
+    return res.summary()

@@ -70,12 +70,14 @@ def test_one_worker_two_workers_and_a_rerun_give_identical_results(client, tmp_p
 
 def _threads(task: dict) -> dict:
     import numba
-    return {"numba_threads": numba.get_num_threads(), "env": os.environ.get("NUMBA_NUM_THREADS")}
+    return {"numba_threads": numba.get_num_threads(), "available": numba.config.NUMBA_NUM_THREADS}
 
 
-def test_a_local_cluster_gives_numba_one_thread_per_worker(client):
+def test_numba_runs_one_thread_per_task_on_a_cluster_unless_asked(client):
     out = runner.run_tasks(_threads, [{"i": i} for i in range(2)], client=client, progress=False)
-    assert all(r == {"numba_threads": 1, "env": "1"} for r in out)
+    assert [r["numba_threads"] for r in out] == [1, 1]
+    out = runner.run_tasks(_threads, [{"i": i} for i in range(2)], client=client, threads=2, progress=False)
+    assert [r["numba_threads"] for r in out] == [min(2, r["available"]) for r in out]
 
 
 def _maybe_fail(task: dict) -> dict:

@@ -15,24 +15,41 @@ def register(p: argparse.ArgumentParser) -> None:
     common.add_sim_options(p)
     p.add_argument("--min-depth", type=common.positive_int, default=2, help="ramped half-and-half minimum depth (2)")
     p.add_argument("--max-depth", type=common.positive_int, default=6, help="ramped half-and-half maximum depth (6)")
-    p.add_argument("--threads", type=common.positive_int, default=None, help="simulator threads (default: numba's)")
+    p.add_argument("--threads", type=common.positive_int, default=None,
+                   help="simulator threads per seed (default: 1 per worker on a cluster, all cores for one seed)")
+    p.add_argument("--workers", type=common.positive_int, default=None, metavar="N",
+                   help="worker processes of the local Dask cluster for --seeds K (default: one per core)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="an existing Dask cluster (tcp://HOST:PORT; default $GPROBOT_SCHEDULER, else a local "
+                        "cluster; 'inline': no Dask); see docs/cluster.md")
+    p.add_argument("--cache", default=None, metavar="DIR",
+                   help="keep each finished seed as a JSON file in DIR; a rerun skips them")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
 
 
 def run(args: argparse.Namespace) -> int:
+    from .. import runner
     from ..errors import UsageError
-    from ..sampling import CIRCLING_RS, sample
+    from ..sampling import CIRCLING_RS, sample_task
+    from ..sim.effects import format_spec, parse_spec
+    from ..sim.simulator import Simulator
     if args.min_depth > args.max_depth:
         raise UsageError(f"--min-depth {args.min_depth} exceeds --max-depth {args.max_depth}")
-    common.load_world_or_fail(args.env)
-    per_seed = []
-    for s in range(args.seed, args.seed + args.seeds):
-        try:
-            res = sample(args.individuals, s, args.env, args.fitness_cases, args.fitness,
-                         args.min_depth, args.max_depth, effects=args.effects, threads=args.threads)
-        except ValueError as exc:
-            raise UsageError(str(exc)) from None
-        per_seed.append(res.summary())
+    world = common.load_world_or_fail(args.env)
+    try:      # bad settings fail here, in one line, before any cluster starts
+        Simulator(world, cases=args.fitness_cases, fitness=args.fitness, effects=args.effects)
+        effects = format_spec(parse_spec(args.effects))
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    tasks = [{"n": args.individuals, "seed": s, "env": args.env, "cases": args.fitness_cases,
+              "fitness": args.fitness, "min_depth": args.min_depth, "max_depth": args.max_depth,
+              "effects": effects, "time_limit_s": None} for s in range(args.seed, args.seed + args.seeds)]
+    key = (lambda t: f"{world.name}_c{t['cases']}_{t['fitness']}_d{t['min_depth']}-{t['max_depth']}"
+                     f"_n{t['n']}_s{t['seed']}_{runner.task_key(t)[:8]}")
+    per_seed = runner.run_tasks(sample_task, tasks, cache=args.cache, key=key, desc="random individuals",
+                                unit="ind", weight=lambda t: t["n"], scheduler=args.scheduler,
+                                workers=args.workers, threads=args.threads, progress=not args.no_progress)
     best = min(per_seed, key=lambda d: d["best"]["raw"])
     doc = {"individuals": sum(d["n"] for d in per_seed), "seeds": [d["seed"] for d in per_seed],
            "environment": per_seed[0]["world"], "fitness_cases": args.fitness_cases,
