@@ -268,17 +268,18 @@ def diagnose(paths: Sequence[str | Path], env: str | None = None, fitness: str =
     opg, per_run = None, None
     if ls.tracker is not None:
         opg = fit.detect(fit.PartGap("odometry", oev0, ofloor, list(train), list(held)))
+        around = (0.0, 0.0)
         if opg.significant:
             opg = fit.explain_part(opg, odata, ["odometry"], rng=rng, progress=step, tol=tol)
-            per_run = fit.fit_odometry_per_run(odata, around=tuple(opg.fits[0].values["odometry"].values()))
-            ev = per_run.pop("ev")
-            per_run["excess_nats_per_item_left"] = float((ev[0].sum() - ev[1].sum() - ofloor.sum())
-                                                          / max(ev[3].sum(), 1.0))
+            around = tuple(opg.fits[0].values["odometry"].values())
             if opg.status not in ("identified", "ambiguous"):
                 # odometry errors matter for poses, not for the controller: reported, never unexplained
                 opg.status = "nuisance"
-        else:
-            per_run = None
+        # scale errors per run (they differ from run to run on a real base): always reported
+        per_run = fit.fit_odometry_per_run(odata, around=around)
+        ev = per_run.pop("ev")
+        per_run["excess_nats_per_item_left"] = float((ev[0].sum() - ev[1].sum() - ofloor.sum())
+                                                      / max(ev[3].sum(), 1.0))
     spg = part("sensing", sev0, sfloor, sdata, sensing_names, sensing_left)
     parts = [p for p in (spg, mpg, opg) if p is not None]
 

@@ -833,14 +833,28 @@ def explain_part(pg: PartGap, data: PartData, candidates: Sequence[str], rng=Non
             return True
         return residual is not None and removes_material(pg.material, left(f))
 
+    if fits[0].nominal and explains(fits[0]):
+        # the best explanation lies within its nominal band: no effect, a small difference
+        pg.status = "none"
+        pg.residual = {**left(fits[0]), "explained_within_tolerance_by": fx_mod.format_spec(fits[0].effects)} \
+            if residual is not None else {"explained_within_tolerance_by": fx_mod.format_spec(fits[0].effects)}
+        return pg
+    if residual is not None and real and pg.material:
+        # in the controller's terms first: a fit that removes the material misfit beats one
+        # that only widens the likelihood (range noise "explaining" a timing error)
+        removing = [f for f in real[:3] if f.nll_gain_heldout > 0 and removes_material(pg.material, left(f))]
+        if removing and removing[0] is not real[0]:
+            real.remove(removing[0])
+            real.insert(0, removing[0])
     if real and explains(real[0]):
         best = real[0]
         pg.explanation = best
         gain = nom_h - best.nll(held)
         pg.tied = [f for f in real[1:] if f.nll(held) - best.nll(held) < TIE * gain and explains(f)]
         pg.status = "ambiguous" if pg.tied else "identified"
-        if not pg.tied:
-            # a second effect hiding under the first: forward selection on held-out runs
+        if not pg.tied and (residual is None or left(best)["material"]):
+            # a second effect hiding under the first (only where what the first leaves is
+            # still material): forward selection on held-out runs
             for other in [f for f in real[1:3] if f.nll_gain_heldout > PAIR_MIN_SHARE * gain]:
                 p = fit_pair(data, best, other, train, held, rng=rng)
                 _score(pg, p, nom_h, tol)

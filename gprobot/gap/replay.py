@@ -586,7 +586,7 @@ def decision_flips(ls: LogSet, sim: np.ndarray, rows: np.ndarray | None = None,
            "share": float(flip.mean()) if len(rows) else 0.0}
     if flip.any():
         k = np.flatnonzero(flip)
-        tv_s, tv_r = np.empty((len(k), 14)), np.empty((len(k), 14))
+        tv_s, tv_r = np.zeros((len(k), 14)), np.zeros((len(k), 14))     # slots 0, 1: functions
         for q, r in enumerate(k):
             terminal_values(np.ascontiguousarray(sim[r]), tv_s[q])
             terminal_values(np.ascontiguousarray(ref[r]), tv_r[q])

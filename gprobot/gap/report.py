@@ -18,14 +18,26 @@ def summary(doc: dict) -> str:
     for e in doc["effects"]:
         vals = ", ".join(f"{k}={v:g} +- {doc_unc:g}" for (k, v), doc_unc in
                          zip(e["values"].items(), e["uncertainty"].values()))
-        lines.append(f"  {e['name']} ({e['part']}): {vals}")
+        share = e.get("behaviour_gap_explained_heldout")
+        lines.append(f"  {e.get('rank', '-')}. {e['name']} ({e['part']}): {vals}"
+                     + ("" if share is None else f"; explains {100 * share:.0f} % of the held-out behavioural gap"))
     if doc["ambiguous_with"]:
         lines.append(f"  cannot be told apart from: {', '.join(doc['ambiguous_with'])}")
         for x in doc["separating_experiment"]:
             lines.append(f"  experiment: {x}")
     for name, p in doc["parts"].items():
         best = p["explanation"]["spec"] if p["explanation"] else "-"
-        lines.append(f"  {name:9s} gap {p['gap_nats_per_item']:+.4f} nats/item ({p['status']}; best: {best})")
+        clear = "clear" if p.get("statistically_clear") else "not clear"
+        mat = (p.get("material") or {}).get("material")
+        lines.append(f"  {name:9s} gap {p['gap_nats_per_item']:+.4f} nats/item, {clear}, "
+                     f"{'material' if mat else 'not material' if mat is not None else 'nuisance'} "
+                     f"({p['status']}; best: {best})")
+    bm = doc.get("baseline_mismatch", {}).get("per_part", {})
+    s = bm.get("sensing") or {}
+    if "sonar_mean_abs_m" in s:
+        lines.append(f"  baseline mismatch (sensing, after {s.get('model') or 'nominal'}): mean |residual| "
+                     f"{100 * s['sonar_mean_abs_m']:.1f} cm, decision flips {100 * s['excess_flip_share']:+.1f} % "
+                     f"beyond pose noise, {'material' if s['material'] else 'not material'}")
     lv = doc["closure"]["levels"]
     for k in ("survival_gap_s", "fitness_gap", "path_distance_m", "sonar_mean_abs_m", "motion_rms_heading_rad"):
         if k in lv:
