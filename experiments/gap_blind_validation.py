@@ -10,11 +10,21 @@ of out-of-library cases called *unexplained*, gap closure on held-out runs,
 and (full mode) the transfer test: controllers evolved in the corrected
 simulator against the nominal one, tested in the pseudo-reality.
 
-    python experiments/gap_blind_validation.py            # full (~10 min on 2 cores)
-    python experiments/gap_blind_validation.py --quick    # CI smoke (< 60 s)
-    python experiments/gap_blind_validation.py --seed 3 --out /tmp/gapval
+Three generators of pseudo-realities (``--generator``): ``gprobot`` (its own
+simulator with hidden effects, :func:`gprobot.gap.recorder.record`),
+``foreign`` (physics written apart from gprobot/sim, :func:`gprobot.foreign.generate`;
+its null differs from the nominal simulator in details only) and ``bridge``
+(logs written by the B21 bridge driving the emulator in lockstep,
+:func:`gprobot.gap.recorder.record_bridge`, odometry poses as on the robot).
 
-Results: ``OUT/results.json`` and figures in ``OUT`` (default docs/gap/).
+    python experiments/gap_blind_validation.py --generator both        # full, gprobot + foreign
+    python experiments/gap_blind_validation.py --generator both --small  # a smaller honest sample
+    python experiments/gap_blind_validation.py --generator bridge      # end to end through the bridge
+    python experiments/gap_blind_validation.py --quick                 # CI smoke (< 60 s)
+
+Results: ``OUT/results[_foreign|_bridge][_quick].json`` and figures with the same
+suffix in ``OUT`` (default docs/gap/); ``--quick`` never overwrites the full results.
+A null is *clean* when no effect is named and the verdict is not *unexplained*.
 """
 from __future__ import annotations
 
@@ -64,20 +74,20 @@ def strength(e) -> float:
             "odometry": lambda: abs(m["distance"]) + abs(m["heading"])}[e.name]()
 
 
-def plan(quick: bool, seed: int) -> list[dict]:
+def plan(quick: bool, seed: int, small: bool = False) -> list[dict]:
     """The pseudo-realities: (kind, effects), drawn from seeds the diagnosis never sees."""
     rng = np.random.default_rng([seed, 99])
     cases = []
     lib = list(fx.LIBRARY)
     singles = ["latency", "specular", "speed"] if quick else lib
-    levels = (0.7,) if quick else LEVELS
+    levels = (0.7,) if quick else (0.9,) if small else LEVELS
     for name in singles:
         for lv in levels:
             cases.append({"kind": "single", "effects": (recorder.draw_effect(name, rng, lv),), "level": lv})
-        if not quick:
+        if not quick and not small:
             for spec in SWEEP[name]:
                 cases.append({"kind": "single", "effects": fx.parse_spec(spec), "level": None})
-    n_null, n_pair, n_out = (1, 1, 1) if quick else (8, 8, 5)
+    n_null, n_pair, n_out = (1, 1, 1) if quick else (4, 3, 3) if small else (8, 8, 5)
     for i in range(n_null):
         cases.append({"kind": "null", "effects": recorder.draw_blind(seed * 1000 + i, "null")[1]})
     for i in range(n_pair):
@@ -87,23 +97,98 @@ def plan(quick: bool, seed: int) -> list[dict]:
     return cases
 
 
-def run_case(i: int, case: dict, tmp: Path, runs: int, T: float, seed: int) -> dict:
+def foreign_plan(quick: bool, seed: int, small: bool = False) -> list[dict]:
+    """Foreign pseudo-realities, drawn by :func:`gprobot.foreign.draw_case` (its own
+    magnitudes and forms: soft specular loss, ring groups, ...); the null is its null."""
+    from gprobot.foreign import draw_case
+    n = {"null": 1, "single": 3, "pair": 1, "outside": 1} if quick else \
+        {"null": 6, "single": 14, "pair": 3, "outside": 5} if small else \
+        {"null": 10, "single": 36, "pair": 8, "outside": 10}
+    cases = []
+    for kind, k in n.items():
+        for i in range(k):
+            _, spec = draw_case(seed * 10000 + 1000 * list(n).index(kind) + i, kind)
+            cases.append({"kind": kind, "spec": spec})
+    return cases
+
+
+def bridge_plan(quick: bool, seed: int, small: bool = False) -> list[dict]:
+    """End to end: the emulator carries the effect, the bridge writes the logs."""
+    specs = [("null", "none", None), ("null", "none", (0.005, 0.005)),
+             ("single", "latency:latency_s=0.5", None), ("single", "turn_gain:gain=0.8", None),
+             ("single", "specular:critical_deg=30,multipath=1", (0.005, 0.005)),
+             ("single", "blind:min_m=0.4", None)]
+    if quick:
+        specs = specs[:1] + specs[2:3]
+    elif small:
+        specs = specs[:3] + specs[4:5]
+    return [{"kind": k, "spec": s, "tracker": t} for k, s, t in specs]
+
+
+def _spec_effects(spec: str) -> list[dict]:
+    """``name:p=v,...;name2:...`` -> [{"name", params...}] (any generator's parameters)."""
+    out = []
+    for part in spec.replace("+", ";").split(";"):
+        part = part.strip()
+        if not part or part == "none":
+            continue
+        name, _, args = part.partition(":")
+        d = {"name": name}
+        for kv in filter(None, args.split(",")):
+            k, _, v = kv.partition("=")
+            d[k] = float(v)
+        out.append(d)
+    return out
+
+
+def _library_effect(d: dict):
+    """The gprobot library effect nearest a truth entry (its library parameters only)."""
+    import dataclasses as dc
+    cls = fx.EFFECTS[d["name"]]
+    kw = {f.name: (int(d[f.name]) if f.type in (int, "int") else d[f.name]) for f in dc.fields(cls) if f.name in d}
+    return cls(**kw)
+
+
+def run_case(i: int, case: dict, tmp: Path, runs: int, T: float, seed: int, generator: str = "gprobot") -> dict:
     logs = tmp / f"case{i:03d}"
     sealed = tmp / f"case{i:03d}.truth.json"
     extra = {"kind": case["kind"], "level": case.get("level")}
-    if case["kind"] == "single":
-        extra["strength"] = strength(case["effects"][0])
-    recorder.record(PROGS, case["effects"], runs, logs, seed=seed * 1000 + i, time_limit_s=T,
-                    truth_path=sealed, truth_extra=extra)
+    if generator == "gprobot":
+        if case["kind"] == "single":
+            extra["strength"] = strength(case["effects"][0])
+        recorder.record(PROGS, case["effects"], runs, logs, seed=seed * 1000 + i, time_limit_s=T,
+                        truth_path=sealed, truth_extra=extra)
+    elif generator == "foreign":
+        from gprobot.foreign import generate
+        eff = _spec_effects(case["spec"])
+        if case["kind"] == "single":
+            extra["strength"] = strength(_library_effect(eff[0]))
+        generate(PROGS, case["spec"], runs, logs, seed=seed * 1000 + i, time_limit_s=T, truth_path=sealed,
+                 truth_extra=extra)
+    else:
+        eff = _spec_effects(case["spec"])
+        if case["kind"] == "single":
+            extra["strength"] = strength(_library_effect(eff[0]))
+        extra["tracker"] = case["tracker"] is not None
+        recorder.record_bridge(PROGS[:2], case["spec"], runs, logs, seed=seed * 1000 + i,
+                               tracker_sigma=case["tracker"], time_limit_s=T, truth_path=sealed, truth_extra=extra)
     t = time.perf_counter()
     doc = diagnosis.diagnose([logs], seed=seed).doc          # the diagnosis sees the logs only
     dt = time.perf_counter() - t
     tr = truth.unseal(sealed)                                # ... and only now the scorer looks
-    return {"case": i, "truth": tr, "verdict": doc["verdict"], "effects": doc["effects"],
+    tr.setdefault("kind", case["kind"])
+    if generator != "gprobot" and tr.get("effect_list") is None:
+        tr["effect_list"] = _spec_effects(case["spec"])
+    return {"case": i, "generator": generator, "truth": tr, "verdict": doc["verdict"], "effects": doc["effects"],
             "ambiguous_with": doc["ambiguous_with"], "spec": doc["spec"],
             "parts": {k: {"has_gap": v["has_gap"], "status": v["status"], "gap_z": v["gap_z"],
-                          "best": None if not v["candidates"] else v["candidates"][0]["effects"]}
+                          "statistically_clear": v["statistically_clear"],
+                          "best": None if not v["candidates"] else v["candidates"][0]["effects"],
+                          "form": (v["explanation"] or {}).get("form")}
                       for k, v in doc["parts"].items()},
+            "baseline_mismatch": {k: None if not isinstance(v, dict) else
+                                  {kk: vv for kk, vv in v.items() if kk not in ("flips", "terms", "per_run_fit")}
+                                  for k, v in doc["baseline_mismatch"]["per_part"].items()},
             "closure": doc["closure"]["levels"], "elapsed_s": dt, "steps": doc["logs"]["steps"]}
 
 
@@ -114,6 +199,11 @@ def top1(r: dict) -> str:
     if r["verdict"] == "none" or not gapped:
         return "none"
     return "unexplained:" + max(gapped, key=lambda p: p["gap_z"])["best"][0]
+
+
+def null_clean(r: dict) -> bool:
+    """A null is clean when no effect is named and the verdict is not *unexplained*."""
+    return not r["effects"] and r["verdict"] != "unexplained"
 
 
 def magnitude_ok(fitted: dict, true: dict) -> dict:
@@ -184,7 +274,9 @@ def score(results: list[dict]) -> dict:
         "top1_accuracy_all_singles": sum(top1(r) == r["truth"]["effect_list"][0]["name"] for r in singles) / max(len(singles), 1),
         "confusion": conf,
         "pairs_both_named": len(pair_ok) / len(pairs) if pairs else None,
-        "null_false_alarms": sum(r["verdict"] != "none" for r in nulls) / len(nulls) if nulls else None,
+        "null_false_alarms": sum(not null_clean(r) for r in nulls) / len(nulls) if nulls else None,
+        "null_verdicts": [r["verdict"] + (":" + "+".join(e["name"] for e in r["effects"]) if r["effects"] else "")
+                          for r in nulls],
         "outside_called_unexplained": sum(r["verdict"] == "unexplained" for r in outs) / len(outs) if outs else None,
         "magnitudes": mags,
         "magnitude_within_10pct_or_2sigma": (sum(bool(c["within_10pct"]) or c["within_2sigma"] for c in mag_checks)
@@ -197,7 +289,7 @@ def score(results: list[dict]) -> dict:
     }
 
 
-def figures(results: list[dict], sc: dict, out: Path) -> None:
+def figures(results: list[dict], sc: dict, out: Path, suffix: str = "") -> None:
     from gprobot import plot
     plt = plot.plt
     lib = list(fx.LIBRARY)
@@ -215,7 +307,7 @@ def figures(results: list[dict], sc: dict, out: Path) -> None:
     ax.set_ylabel("hidden effect")
     ax.set_title("Blind validation: confusion of single library effects (all magnitudes)")
     fig.tight_layout()
-    plot.save(fig, out / "confusion.png")
+    plot.save(fig, out / f"confusion{suffix}.png")
     mags = sc["magnitudes"]
     pts = [(f"{m['effect']}.{p}", c) for m in mags for p, c in m.items()
            if p != "effect" and c["true"] not in (0, 0.0)]
@@ -234,7 +326,7 @@ def figures(results: list[dict], sc: dict, out: Path) -> None:
         ax.set_ylim(-60, 60)
         ax.set_title("Magnitude error of correctly identified single effects (bars: 2 sigma; grey: 10 %)", fontsize=9)
         fig.tight_layout()
-        plot.save(fig, out / "magnitudes.png")
+        plot.save(fig, out / f"magnitudes{suffix}.png")
     cl = sc["closure_heldout_correct_cases"]
     keys = [k for k, v in cl.items() if v["reduction"] is not None]
     fig, ax = plt.subplots(figsize=(6, 3))
@@ -245,7 +337,7 @@ def figures(results: list[dict], sc: dict, out: Path) -> None:
     ax.legend(fontsize=7)
     ax.set_title("How far: gap closed on held-out runs (correctly identified cases)", fontsize=9)
     fig.tight_layout()
-    plot.save(fig, out / "closure.png")
+    plot.save(fig, out / f"closure{suffix}.png")
 
 
 def transfer_cases(results: list[dict], seeds, quick: bool, T: float) -> list:
@@ -266,53 +358,78 @@ def transfer_cases(results: list[dict], seeds, quick: bool, T: float) -> list:
     return out
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="CI smoke: a handful of cases, short runs")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default=str(ROOT / "docs" / "gap"))
-    ap.add_argument("--no-transfer", action="store_true", help="skip the evolve-and-transfer test")
-    ap.add_argument("--from-results", default=None, metavar="FILE",
-                    help="re-score the cases of an earlier results.json (no new diagnoses) and redo the figures")
-    a = ap.parse_args(argv)
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    T, runs = (40.0, 2) if a.quick else (120.0, 2)
+def _suffix(generator: str, quick: bool) -> str:
+    return ("" if generator == "gprobot" else f"_{generator}") + ("_quick" if quick else "")
+
+
+def validate(generator: str, a, out: Path) -> dict:
+    """Record, diagnose and score one generator's pseudo-realities; write its results and figures."""
+    T = 40.0 if a.quick else (60.0 if generator == "bridge" else 120.0)
+    runs = 2
+    suffix = _suffix(generator, a.quick)
     t0 = time.perf_counter()
     if a.from_results:
         prev = json.loads(Path(a.from_results).read_text())
         results = prev["cases"]
         t0 -= prev["score"].get("cases_elapsed_s", 0.0)
     else:
-        cases = plan(a.quick, a.seed)
+        cases = {"gprobot": plan, "foreign": foreign_plan, "bridge": bridge_plan}[generator](a.quick, a.seed, a.small)
         results = []
         from tqdm import tqdm
         with tempfile.TemporaryDirectory() as tmp:
-            for i, c in enumerate(tqdm(cases, desc="pseudo-realities", file=sys.stderr)):
-                results.append(run_case(i, c, Path(tmp), runs, T, a.seed))
+            for i, c in enumerate(tqdm(cases, desc=f"{generator} pseudo-realities", file=sys.stderr)):
+                results.append(run_case(i, c, Path(tmp), runs, T, a.seed, generator))
     sc = score(results)
     sc["cases_elapsed_s"] = time.perf_counter() - t0
-    (out / "results.json").write_text(json.dumps({"score": sc, "cases": results}, indent=1, default=float) + "\n")
-    if not a.no_transfer:
+    sc["settings"] = {"generator": generator, "quick": a.quick, "small": a.small, "seed": a.seed,
+                      "runs_per_controller": runs, "time_limit_s": T,
+                      "controllers": PROGS[:2] if generator == "bridge" else PROGS, "levels": LEVELS}
+    (out / f"results{suffix}.json").write_text(json.dumps({"score": sc, "cases": results}, indent=1, default=float)
+                                               + "\n")
+    if not a.no_transfer and generator == "gprobot":
         sc["transfer"] = transfer_cases(results, [a.seed + 1] if a.quick else [a.seed + 1, a.seed + 2],
                                         a.quick, 60.0 if a.quick else 120.0)
     sc["elapsed_s"] = time.perf_counter() - t0
-    sc["settings"] = {"quick": a.quick, "seed": a.seed, "runs_per_controller": runs, "time_limit_s": T,
-                      "controllers": PROGS, "levels": LEVELS}
-    (out / "results.json").write_text(json.dumps({"score": sc, "cases": results}, indent=1, default=float) + "\n")
-    figures(results, sc, out)
+    (out / f"results{suffix}.json").write_text(json.dumps({"score": sc, "cases": results}, indent=1, default=float)
+                                               + "\n")
+    figures(results, sc, out, suffix)
+    print(f"--- {generator}")
     keys = ("n_cases", "top1_accuracy_above_threshold", "n_above_threshold", "top1_accuracy_all_singles",
-            "pairs_both_named", "null_false_alarms", "outside_called_unexplained",
+            "pairs_both_named", "null_false_alarms", "null_verdicts", "outside_called_unexplained",
             "magnitude_within_10pct_or_2sigma", "magnitude_within_10pct", "magnitude_within_2sigma",
             "mean_diagnosis_s", "elapsed_s")
     for k in keys:
-        print(f"{k}: {sc[k]}")
+        print(f"{k}: {sc.get(k)}")
     print("detectability:", json.dumps({k: v and (v["weakest_detected"], v["strongest_missed"])
                                         for k, v in sc["detectability_threshold"].items()}))
     print("closure:", json.dumps({k: v["reduction"] for k, v in sc["closure_heldout_correct_cases"].items()}))
     for t in sc.get("transfer", []):
         print("transfer:", t["reality"], "nominal", t["nominal"]["mean_survived"], "corrected",
               t["corrected"]["mean_survived"], "of", t["test_runs"])
+    return sc
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="CI smoke: a handful of cases, short runs (*_quick files)")
+    ap.add_argument("--small", action="store_true",
+                    help="a smaller honest sample: gprobot 20 cases, foreign 28 (instead of 70 and 64)")
+    ap.add_argument("--generator", choices=("gprobot", "foreign", "bridge", "both"), default="gprobot",
+                    help="which pseudo-realities: gprobot's simulator, the foreign generator, the bridge + "
+                         "emulator end to end, or gprobot and foreign (default gprobot)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=str(ROOT / "docs" / "gap"))
+    ap.add_argument("--no-transfer", action="store_true", help="skip the evolve-and-transfer test")
+    ap.add_argument("--from-results", default=None, metavar="FILE",
+                    help="re-score the cases of an earlier results file (no new diagnoses) and redo the figures")
+    a = ap.parse_args(argv)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    gens = ("gprobot", "foreign") if a.generator == "both" else (a.generator,)
+    if a.from_results and len(gens) > 1:
+        ap.error("--from-results re-scores one generator's file: give --generator too")
+    for g in gens:
+        validate(g, a, out)
     return 0
 
 
