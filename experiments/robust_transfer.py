@@ -53,9 +53,11 @@ PROGS = ["(IFLTE FR FL TL TR)",
 METHODS = ("nominal", "corrected", "robust-grid", "robust-random", "robust-diagnosis")
 ROBUST = ("robust-grid", "robust-random", "robust-diagnosis")
 
-#: the grid: 2 (3 in --full) magnitudes of the three effects that cost the nominal bests most in
-#: docs/gap.md's transfer experiment
-GRID = {2: "grid:latency:latency_s=0.2|0.7;turn_gain:gain=0.75|1.25;specular:critical_deg=20|45,multipath=1",
+#: the grids: 2 (3 in --full) magnitudes of the effects that cost the nominal bests most in
+#: docs/gap.md's transfer experiment (the reduced run uses the 4 of latency x turn gain)
+GRID = {"tiny": "grid:latency:latency_s=0.2|0.7",
+        4: "grid:latency:latency_s=0.2|0.7;turn_gain:gain=0.75|1.25",
+        2: "grid:latency:latency_s=0.2|0.7;turn_gain:gain=0.75|1.25;specular:critical_deg=20|45,multipath=1",
         3: "grid:latency:latency_s=0.1|0.4|0.8;turn_gain:gain=0.7|1|1.3;specular:critical_deg=15|30|60,multipath=1"}
 #: domain randomisation over the blind-validation ranges of the behaviour-changing library effects
 RANDOM_BODY = ("latency:latency_s=0..1;turn_gain:gain=0.6..1.4;speed:scale=0.7..1.3;"
@@ -65,18 +67,21 @@ RANDOM_BODY = ("latency:latency_s=0..1;turn_gain:gain=0.6..1.4;speed:scale=0.7..
 def settings(size: str) -> dict:
     if size == "tiny":        # the test suite's smoke run
         return {"population": 8, "generations": 2, "cases": 1, "seeds": 1, "time_limit_s": 10.0, "log_runs": 2,
-                "log_s": 10.0, "grid_levels": 2, "grid_first": 2, "random_n": 2, "diag_n": 2, "kinds": ("single",),
+                "log_s": 10.0, "grid": GRID["tiny"], "random_n": 2, "diag_n": 2, "kinds": ("single",),
                 "rule": "q0.25"}
     if size == "quick":
         return {"population": 10, "generations": 2, "cases": 2, "seeds": 2, "time_limit_s": 30.0, "log_runs": 2,
-                "log_s": 40.0, "grid_levels": 2, "grid_first": 2, "random_n": 2, "diag_n": 2, "kinds": ("single",),
+                "log_s": 40.0, "grid": GRID["tiny"], "random_n": 2, "diag_n": 2, "kinds": ("single",),
                 "rule": "q0.25"}
     if size == "full":
         return {"population": 75, "generations": 20, "cases": 3, "seeds": 8, "time_limit_s": 120.0, "log_runs": 2,
-                "log_s": 120.0, "grid_levels": 3, "grid_first": None, "random_n": 27, "diag_n": 16,
+                "log_s": 120.0, "grid": GRID[3], "random_n": 27, "diag_n": 16,
                 "kinds": ("single", "single", "pair", "pair", "outside"), "rule": "q0.25"}
-    return {"population": 24, "generations": 5, "cases": 3, "seeds": 3, "time_limit_s": 60.0, "log_runs": 2,
-            "log_s": 60.0, "grid_levels": 2, "grid_first": None, "random_n": 8, "diag_n": 4,
+    # reduced (the committed run): 4 grid configurations (2 latencies x 2 turn gains), 4 random, 2
+    # diagnosis draws; pop 60 x 10 generations, 120 s cases (a first try at pop 24 x 5 generations,
+    # 60 s cases found nothing better than programs that drive straight into a wall after 13-47 s)
+    return {"population": 60, "generations": 10, "cases": 3, "seeds": 3, "time_limit_s": 120.0, "log_runs": 2,
+            "log_s": 60.0, "grid": GRID[4], "random_n": 4, "diag_n": 2,
             "kinds": ("single", "pair", "outside"), "rule": "q0.25"}
 
 
@@ -279,8 +284,7 @@ def main(argv=None) -> int:
     dres = runner.run_tasks(task, dtasks, cache=cache, desc="diagnoses", scheduler=scheduler, workers=a.workers)
     diags = {r["key"]: d for r, d in zip(reals, dres)}
 
-    grid = robust.parse(GRID[st["grid_levels"]], a.seed)
-    grid_conf = robust.to_json(grid)[:st["grid_first"]] if st["grid_first"] else robust.to_json(grid)
+    grid_conf = robust.to_json(robust.parse(st["grid"], a.seed))
     rand = robust.parse(f"random:{st['random_n']}:{RANDOM_BODY}", a.seed)
     etasks, keys = [], []
     for s in gp_seeds:
@@ -307,7 +311,7 @@ def main(argv=None) -> int:
     doc = {"command": _common.command_line(),
            "settings": {**st, "size": size, "seed": a.seed, "gp_seeds": gp_seeds, "test_runs": TEST_RUNS,
                         "pass": PASS, "workers": a.workers, "controllers_logged": PROGS,
-                        "grid": GRID[st["grid_levels"]], "grid_configurations": len(grid_conf),
+                        "grid_configurations": len(grid_conf),
                         "random": f"random:{st['random_n']}:{RANDOM_BODY}", "kinds": list(st["kinds"])},
            "realities": [{**r, "diagnosis": diags[r["key"]]} for r in reals],
            **summarise(reals, diags, runs, st),
