@@ -116,3 +116,13 @@ def test_cycle_skipping_still_skips_through_the_table():
     assert res.survival_s[0, 0] == 300.0
     # a circle takes 90 periods; Brent finds it within a few hundred, not 3000
     assert sim.memo_table().counts[0, 1] < 400
+
+
+def test_a_pickled_simulator_leaves_its_table_behind():
+    import pickle
+    pop = _random(20, 8)
+    sim = Simulator("corridor", 2, robot=SHORT)
+    first = sim.evaluate_cases(pop)
+    copy = pickle.loads(pickle.dumps(sim))
+    assert copy._memo_table is None and sim.memo_table().nodes > 0
+    _same(first, copy.evaluate_cases(pop))

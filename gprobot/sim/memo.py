@@ -33,6 +33,8 @@ never change).
 """
 from __future__ import annotations
 
+import threading
+
 import numba
 import numpy as np
 from numba import prange
@@ -382,6 +384,7 @@ class MemoTable:
         #: cumulative per case: table look-ups, periods simulated (nodes made), look-ups that missed
         self.counts = np.zeros((n_cases, 3), dtype=np.int64)
         self.evictions = 0
+        self._lock = threading.Lock()            # one batch at a time writes the tables
         c, cap = n_cases, self.max_nodes
         self.child = np.empty((c, cap, 3), np.int32)
         self.kstep = np.empty((c, cap), np.int32)
@@ -420,6 +423,12 @@ class MemoTable:
                  survival, rotation, reason, raw) -> None:
         """Fill the (n, C) outputs for ``population``: phase 1 walks every job in parallel,
         phase 2 simulates what is missing case by case, emptying full tables."""
+        with self._lock:
+            self._evaluate(population, world_arrays, starts, rp, bearings, fx, seed, kind,
+                           survival, rotation, reason, raw)
+
+    def _evaluate(self, population, world_arrays, starts, rp, bearings, fx, seed, kind,
+                  survival, rotation, reason, raw) -> None:
         n, nc = len(population), self.n_cases
         jnode = np.zeros((n, nc), dtype=np.int64)
         wf = np.zeros((n, nc, 5))

@@ -128,6 +128,13 @@ class Simulator:
         self.memo_mb = float(memo_mb)
         self._memo_table = None
 
+    def __getstate__(self):
+        # a pickled simulator (sent to a worker) travels without its memo: a cold memo
+        # only re-simulates, so results are the same
+        state = self.__dict__.copy()
+        state["_memo_table"] = None
+        return state
+
     def memo_table(self) -> memo_mod.MemoTable:
         """The memo tables of this simulator's cases (created on first use)."""
         if self._memo_table is None:
