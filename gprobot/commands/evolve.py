@@ -47,6 +47,8 @@ def register(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot-time-scale", type=float, default=None, metavar="X",
                    help="with --robot: the emulator's time scale (1 for a real robot)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-memo", action="store_true",
+                   help="simulate every period (no behavioural memo; same results, slower: for benchmarks)")
 
 
 _SETTING_FLAGS = ("env", "fitness_cases", "fitness", "effects", "population", "generations", "elitism",
@@ -95,7 +97,7 @@ def _settings_from(args) -> tuple:
     return settings, cfg, seed
 
 
-def _fitness_for(settings: dict, cfg, seed: int, threads, out_dir: Path):
+def _fitness_for(settings: dict, cfg, seed: int, threads, out_dir: Path, memo: bool = True):
     from ..errors import UsageError
     from ..sim.simulator import Simulator
     if settings.get("robot"):
@@ -116,7 +118,7 @@ def _fitness_for(settings: dict, cfg, seed: int, threads, out_dir: Path):
         return robust.fitness_from_settings(settings, world, cfg, seed, threads)
     try:
         return Simulator(world, cases=cfg.fitness_cases, effects=settings["effects"], fitness=cfg.fitness,
-                         seed=seed, threads=threads)
+                         seed=seed, threads=threads, memo=memo)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
 
@@ -142,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
             out_dir.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise UsageError(f"cannot create run directory {out_dir}: {exc.strerror or exc}") from None
-    fitness = _fitness_for(settings, cfg, seed, args.threads, out_dir)
+    fitness = _fitness_for(settings, cfg, seed, args.threads, out_dir, memo=not args.no_memo)
 
     from tqdm import tqdm
     bar = tqdm(total=cfg.generations, initial=state.generation + 1 if args.resume else 0, desc="generations",
