@@ -32,7 +32,7 @@ from deap import base, creator, gp, tools
 from gprobot import evolve, tree
 from gprobot.config import DEG, GPConfig, RobotConfig, sonar_bearings_rad
 from gprobot.sim import kernel
-from gprobot.sim.fitness import case_fitness
+from gprobot.fitness import case_fitness
 from gprobot.sim.simulator import Simulator, robot_params
 from gprobot.sim.world import load_world
 

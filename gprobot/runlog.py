@@ -30,15 +30,14 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from . import config
+from . import config, outcome
 from .errors import UsageError
 
 FORMAT = "gprobot-runlog"
 VERSION = 1
 N_SONAR = 24
-#: reasons a writer may give; "incomplete" is set only by a reader (spec)
-END_REASONS = ("time_limit", "sonar_abort", "bump", "watchdog", "link_lost", "operator", "error")
-INCOMPLETE = "incomplete"
+#: reasons a writer may give; "incomplete" is set only by a reader (spec): one list, in gprobot.outcome
+END_REASONS, INCOMPLETE = outcome.END_REASONS, outcome.INCOMPLETE
 POSE_SOURCES = ("odometry", "tracker")
 _STEP_KEYS = frozenset({"t", "sonar", "bump", "cmd_turn", "cmd_speed", "odometry", "tracker", "end"})
 _DIGITS = 6

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gprobot import evolve
+from gprobot import fitness
 from gprobot.interpreter import execute
 
 W = 0.6981317007977318
@@ -30,4 +30,4 @@ def synthetic_fitness(population, generation):
             rights += turn < 0
         right[i] = rights / len(SONARS)
         raw[i] = abs(right[i] - 1.0 / 3.0) + 0.001 * population.sizes()[i]
-    return evolve.FitnessResult(raw, {"right_share": right, "success": right > 0.3})
+    return fitness.FitnessResult(raw, {"right_share": right, "success": right > 0.3})

@@ -7,7 +7,7 @@ import pytest
 from gprobot import tree
 from gprobot.config import DEG, RobotConfig, SonarConfig
 from gprobot.sim import effects, kernel
-from gprobot.sim.fitness import adjusted, case_fitness
+from gprobot.fitness import adjusted, case_fitness
 from gprobot.sim.robot import SimRobot
 from gprobot.sim.simulator import Simulator
 

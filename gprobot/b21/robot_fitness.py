@@ -35,7 +35,7 @@ started never counts, whatever ended it (it is driven again after the
 resume).  So a run with faults, stops and resumes gives exactly the result of
 a run with none, on any machine, under any load.
 
-Fitness per case: ``gprobot.sim.fitness.case_fitness`` (spec: D = t/T,
+Fitness per case: ``gprobot.fitness.case_fitness`` (spec: D = t/T,
 R_s = |r_s| / (w t), ``1 - D(1 - sqrt(R_s))``).
 """
 from __future__ import annotations
@@ -108,8 +108,7 @@ def make_robot_fitness(port_url: str, out_dir, cases: int = 2, env_name: str = "
     The bridge connects on the first evaluation that is not in the journal and
     stays connected; ``fitness.close()`` disconnects (also done at exit).
     """
-    from ..evolve import FitnessResult
-    from ..sim.fitness import case_fitness
+    from ..fitness import FitnessResult, case_fitness
     from ..sim.world import load_world
 
     world = load_world(env_name)

@@ -35,8 +35,9 @@ RP_RADIUS, RP_SPEED, RP_TURN_RATE, RP_STEPS, RP_SUB, RP_H, RP_ABORT, RP_MAX_TR, 
     RP_ODO_L, RP_ODO_R, RP_ODO_TRACK, RP_MAX_READING = range(13)
 N_RP = 13
 
-REASON_TIME, REASON_SONAR, REASON_BUMP = 0, 1, 2
-REASONS = ("time_limit", "sonar_abort", "bump")
+# the end reasons' names and codes are the shared run-log vocabulary, not physics
+from ..outcome import REASON_BUMP, REASON_SONAR, REASON_TIME  # noqa: E402,F401
+from ..outcome import SIM_REASONS as REASONS  # noqa: E402
 
 _M1 = np.uint64(0xFF51AFD7ED558CCD)      # MurmurHash3's fmix64 constants
 _M2 = np.uint64(0xC4CEB9FE1A85EC53)

@@ -25,17 +25,16 @@ import numpy as np
 from numba import prange
 
 from .. import interpreter
+from ..fitness import case_raw_fitness
+from ..outcome import REASON_BUMP, REASON_SONAR, REASON_TIME  # noqa: F401 (kernel.REASON_*: the sim's codes)
+from ..outcome import SIM_REASONS as REASONS
 from . import effects as fx_
-from .fitness import case_raw_fitness
 from .raycast import cast_ray, incidence_rad, nearest_wall_m
 
 # --- robot parameter vector (built by simulator.robot_params) -------------
 RP_RADIUS, RP_SPEED, RP_TURN_RATE, RP_DT, RP_T_LIMIT, RP_ABORT, RP_MAX_TR, RP_OFFSET, \
     RP_N_RAYS, RP_HALF, RP_STEPS = range(11)
 N_RP = 11
-
-REASON_TIME, REASON_SONAR, REASON_BUMP = 0, 1, 2
-REASONS = ("time_limit", "sonar_abort", "bump")
 
 _FX_SPEC_ANGLE = fx_.SPECULAR_ANGLE
 _FX_SPEC_MODE = fx_.SPECULAR_MODE

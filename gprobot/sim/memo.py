@@ -41,7 +41,7 @@ from numba import prange
 
 from .. import interpreter
 from . import kernel
-from .fitness import case_raw_fitness
+from ..fitness import case_raw_fitness
 
 ALIVE = -1
 FULL = -2          # memo_case: the table ran out of room

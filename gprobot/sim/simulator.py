@@ -18,7 +18,7 @@ from ..interpreter import Program
 from . import effects as effects_mod
 from . import kernel
 from . import memo as memo_mod
-from .fitness import fitness_code
+from ..fitness import FitnessResult, case_raw_fitness, fitness_code
 from .world import World, load_world
 
 
@@ -181,7 +181,6 @@ class Simulator:
         generation or individual), so outcomes are cached by program: individuals
         copied by reproduction are not simulated again.
         """
-        from ..evolve import FitnessResult
         cache = self.__dict__.setdefault("_cache", {})
         keys = [population.program(i).tobytes() for i in range(len(population))]
         todo = sorted({k: i for i, k in reversed(list(enumerate(keys))) if k not in cache}.values())
@@ -213,7 +212,6 @@ class Simulator:
         s, r, why, k = kernel.run_case(prog.codes, prog.spans, 0, len(prog.codes), self.world.arrays,
                                        np.ascontiguousarray(pose0), self.rp, self.bearings, self.fx,
                                        self.seed, case, rec_t, rec_pose, rec_odo, rec_sonar, rec_cmd)
-        from .fitness import case_raw_fitness
         raw = case_raw_fitness(s, r, self.kind, self.robot.time_limit_s, self.robot.turn_rate_rps)
         return Trajectory(rec_t[:k].copy(), rec_pose[:k + 1].copy(), rec_odo[:k + 1].copy(),
                           rec_sonar[:k].copy(), rec_cmd[:k].copy(), float(s), float(r),
