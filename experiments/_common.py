@@ -77,9 +77,10 @@ class CaseFitness:
         return tuple(np.array([r[f] for r in rows]) for f in range(4))
 
     def __call__(self, population, generation=0):
-        from gprobot.evolve import FitnessResult
+        from gprobot.fitness import FitnessResult
+        from gprobot.outcome import REASON_TIME
         survival, reason, raw_case, rs = self.evaluate(population)
-        success = np.all(reason == 0, axis=1)
+        success = np.all(reason == REASON_TIME, axis=1)
         strict = strict_success(success, rs)
         return FitnessResult(raw=raw_case.mean(axis=1), extras={
             "survival_s": survival.mean(axis=1), "min_survival_s": survival.min(axis=1),
@@ -91,16 +92,17 @@ def describe_program(sim, program: str) -> dict:
     """Per-case outcome of one program (JSON-able)."""
     from gprobot import tree
     res = sim.evaluate_cases(tree.Population.from_sexprs([program]))
-    from gprobot.sim.kernel import REASONS
+    from gprobot.fitness import adjusted
+    from gprobot.outcome import SIM_REASONS
     rs = res.unbalanced_turning[0]
     success = bool(res.success[0])
     return {
         "program": program,
         "size": int(tree.size(tree.parse(program))),
         "depth": int(tree.depth(tree.parse(program))),
-        "raw": float(res.raw[0]), "adjusted": float(1.0 / (1.0 + res.raw[0])),
+        "raw": float(res.raw[0]), "adjusted": float(adjusted(res.raw[0])),
         "survival_s": [float(x) for x in res.survival_s[0]],
-        "reason": [REASONS[int(r)] for r in res.reason[0]],
+        "reason": [SIM_REASONS[int(r)] for r in res.reason[0]],
         "rs": [float(x) for x in rs],
         "raw_case": [float(x) for x in res.raw_case[0]],
         "success": success,

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gprobot import evolve, tree
+from gprobot import evolve, fitness, tree
 from gprobot.config import GPConfig
 from synthetic_fitness import synthetic_fitness
 
@@ -280,7 +280,7 @@ def test_fitness_seam_accepts_arrays_and_checks_shapes():
     with pytest.raises(ValueError, match="NaN"):
         evolve.run(SMALL, lambda pop, g: np.full(len(pop), np.nan), seed=1)
     with pytest.raises(ValueError, match="extra 'x'"):
-        evolve.run(SMALL, lambda pop, g: evolve.FitnessResult(np.zeros(len(pop)), {"x": np.zeros(2)}), seed=1)
+        evolve.run(SMALL, lambda pop, g: fitness.FitnessResult(np.zeros(len(pop)), {"x": np.zeros(2)}), seed=1)
 
 
 def test_bad_seed_is_a_usage_error():
