@@ -78,9 +78,10 @@ def settings(size: str) -> dict:
                 "log_s": 120.0, "grid": GRID[3], "random_n": 27, "diag_n": 16,
                 "kinds": ("single", "single", "pair", "pair", "outside"), "rule": "q0.25"}
     # reduced (the committed run): 4 grid configurations (2 latencies x 2 turn gains), 4 random, 2
-    # diagnosis draws; pop 60 x 10 generations, 120 s cases (a first try at pop 24 x 5 generations,
-    # 60 s cases found nothing better than programs that drive straight into a wall after 13-47 s)
-    return {"population": 60, "generations": 10, "cases": 3, "seeds": 3, "time_limit_s": 120.0, "log_runs": 2,
+    # diagnosis draws; pop 75 x 15 generations, 4 GP seeds, 120 s cases (a first try at pop 24 x 5
+    # generations, 60 s cases found nothing better than programs that drive straight into a wall
+    # after 13-47 s; pop 60 x 10, 3 seeds is in docs/robust.md)
+    return {"population": 75, "generations": 15, "cases": 3, "seeds": 4, "time_limit_s": 120.0, "log_runs": 2,
             "log_s": 60.0, "grid": GRID[4], "random_n": 4, "diag_n": 2,
             "kinds": ("single", "pair", "outside"), "rule": "q0.25"}
 
