@@ -449,13 +449,14 @@ def cli_settings(spec: str | None, rule: str | None, seed: int) -> dict:
             "robust_kinds": list(cs.kinds)}
 
 
-def fitness_from_settings(settings: dict, world, cfg, seed: int, threads: int | None) -> RobustFitness:
-    """The robust fitness of a run's stored settings (new or resumed)."""
+def fitness_from_settings(settings: dict, world, cfg, seed: int, threads: int | None,
+                          memo: bool = True) -> RobustFitness:
+    """The robust fitness of a run's stored settings (new or resumed); ``memo=False``: ``--no-memo``."""
     cs = from_json(settings["robust"], settings["robust_configurations"], settings.get("robust_kinds"))
     try:
         return RobustFitness(cs, settings.get("robust_rule", DEFAULT_RULE), world, cases=cfg.fitness_cases,
                              base_effects=settings.get("effects", "none"), fitness=cfg.fitness, seed=seed,
-                             threads=threads)
+                             threads=threads, memo=memo)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
 
