@@ -115,7 +115,7 @@ def _fitness_for(settings: dict, cfg, seed: int, threads, out_dir: Path, memo: b
     world = common.load_world_or_fail(settings["env"])
     if settings.get("robust"):
         from .. import robust
-        return robust.fitness_from_settings(settings, world, cfg, seed, threads)
+        return robust.fitness_from_settings(settings, world, cfg, seed, threads, memo=memo)
     try:
         return Simulator(world, cases=cfg.fitness_cases, effects=settings["effects"], fitness=cfg.fitness,
                          seed=seed, threads=threads, memo=memo)
