@@ -36,7 +36,7 @@ import numpy as np
 
 from . import checkpoint as ckpt
 from . import errors, tree
-from .fitness import FitnessFunction, FitnessResult, adjusted  # noqa: F401 (evolve.FitnessResult: old home)
+from .fitness import FitnessFunction, FitnessResult, adjusted
 from .config import GPConfig, to_dict
 
 _N_FUNCTIONS = len(tree.FUNCTIONS)          # IFLTE, PROGN2 are opcodes 0, 1
@@ -127,11 +127,6 @@ def grow(rng: np.random.Generator, max_depth: int, root_function: bool = True) -
     return _random_tree(rng, max_depth, False, root_function)
 
 
-# --- populations -----------------------------------------------------------
-population_of = tree.population_of          # old home: callers may still import it from here
-program_depths = tree.program_depths
-
-
 def _depth(codes: np.ndarray) -> int:
     return int(tree.node_depths_kernel(codes).max())
 
@@ -169,7 +164,7 @@ def ramped_half_and_half(rng: np.random.Generator, n: int, min_depth: int = GPCo
                     break
             seen.add(key)
             programs.append(p)
-    return population_of(programs)
+    return tree.population_of(programs)
 
 
 # --- operators -------------------------------------------------------------
@@ -306,7 +301,7 @@ def breed(rng: np.random.Generator, population: tree.Population, raw: np.ndarray
             counts["mutation"] += 1
             parent = population.program(tournament(rng, raw, config.tournament_size))
             out.append(mutation(rng, parent, config.max_depth, config.mutation_max_depth))
-    return BreedResult(population_of(out), counts, rejections, config.elitism)
+    return BreedResult(tree.population_of(out), counts, rejections, config.elitism)
 
 
 def _evaluate(fitness: FitnessFunction, population: tree.Population, generation: int) -> FitnessResult:
@@ -335,7 +330,7 @@ def generation_stats(generation: int, population: tree.Population, result: Fitne
     best = int(np.argmin(raw))
     sizes = population.sizes()
     if depths is None:
-        depths = program_depths(population)
+        depths = tree.program_depths(population)
     stats = {
         "generation": int(generation),
         "best_raw": float(raw[best]),

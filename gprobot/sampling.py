@@ -11,7 +11,7 @@ both use it, one seed per task on Dask (:func:`sample_task`, :mod:`gprobot.runne
 Two notions of success are reported (``docs/results.md`` says why):
 
 * ``success`` (spec ``b21.md``): survived the full time limit in every fitness case;
-* ``success_strict``: that, and R_s <= :data:`CIRCLING_RS` in every case.  In our corridor a
+* ``success_strict``: that, and R_s <= :data:`gprobot.fitness.CIRCLING_RS` in every case.  In our corridor a
   robot that turns one way all the time (radius 0.143 m) never comes within 0.40 m of a wall
   and so "survives"; about a third of random individuals do that.  R_s near 1 marks them.
 """
@@ -27,7 +27,7 @@ from .config import RobotConfig
 # CIRCLING_RS (R_s above it in any case marks a circler) is defined once, in gprobot.fitness;
 # survivors cluster at R_s ~ 1 with a thin spread below, so the experiments also report the
 # counts at 0.1 ... 0.9 (docs/results.md).
-from .fitness import CIRCLING_RS, strict_success  # noqa: F401  (CIRCLING_RS re-exported)
+from .fitness import strict_success
 
 
 @dataclass(frozen=True)

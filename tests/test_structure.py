@@ -100,13 +100,14 @@ def test_one_list_of_end_reasons():
     assert tuple(runlog.END_REASONS) == outcome.END_REASONS
 
 
-def test_moved_names_are_the_same_objects_at_their_old_homes():
+def test_moved_names_have_one_home_and_no_alias_left():
+    import importlib.util
     from gprobot import evolve, fitness, tree
-    from gprobot.sim import fitness as sim_fitness
+    assert importlib.util.find_spec("gprobot.sim.fitness") is None      # the old module is gone
+    assert not hasattr(evolve, "population_of") and not hasattr(evolve, "program_depths")
+    assert callable(tree.population_of) and callable(tree.program_depths)
+    # evolve uses the one FitnessResult and adjusted fitness, it defines none of its own
     assert evolve.FitnessResult is fitness.FitnessResult and evolve.adjusted is fitness.adjusted
-    assert evolve.population_of is tree.population_of and evolve.program_depths is tree.program_depths
-    for name in ("unbalanced_turning", "case_raw_fitness", "case_fitness", "fitness_code", "adjusted"):
-        assert getattr(sim_fitness, name) is getattr(fitness, name)
 
 
 # --- the numba cache is keyed by the kernel sources ----------------------------------------

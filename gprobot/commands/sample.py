@@ -31,7 +31,8 @@ def register(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from .. import runner
     from ..errors import UsageError
-    from ..sampling import CIRCLING_RS, sample_task
+    from ..fitness import CIRCLING_RS
+    from ..sampling import sample_task
     from ..sim.effects import format_spec, parse_spec
     from ..sim.simulator import Simulator
     if args.min_depth > args.max_depth:

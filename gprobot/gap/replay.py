@@ -40,7 +40,7 @@ from ..interpreter import execute as interpreter_execute  # THE interpreter
 from ..interpreter import terminal_values
 from ..sim import effects as fx_mod
 from ..sim import kernel
-from ..sim.fitness import case_raw_fitness, fitness_code
+from ..fitness import case_raw_fitness, fitness_code
 from ..sim.raycast import cast_ray, incidence_rad
 from ..sim.simulator import robot_params
 from ..sim.world import World, load_world
