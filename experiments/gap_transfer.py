@@ -26,6 +26,11 @@ the per-run survival counts (the evolution run is the unit of replication).
     python experiments/gap_transfer.py            # full (~15 min on 2 cores)
     python experiments/gap_transfer.py --quick    # CI smoke (< 30 s)
 
+The diagnoses and GP runs are independent tasks on Dask (:mod:`gprobot.runner`): a local
+cluster by default, ``--scheduler tcp://HOST:PORT`` for an existing one (docs/cluster.md),
+in two phases (diagnoses + nominal runs, then the corrected runs that need the diagnoses);
+each finished task is cached one file under ``--cache``, so a stopped run resumes.
+
 Writes ``OUT/gap_transfer.json`` and ``OUT/gap_transfer.png`` (default figures/).
 """
 from __future__ import annotations
@@ -35,7 +40,6 @@ import math
 import sys
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from fractions import Fraction
 from pathlib import Path
 
@@ -105,14 +109,8 @@ def permutation_two_sided(x: list[int], y: list[int]) -> float:
 
 
 # --------------------------------------------------------------------------- jobs (run in workers)
-def _one_thread():
-    import numba
-    numba.set_num_threads(1)
-
-
 def diagnose_job(job: dict) -> dict:
     """Record logs in a pseudo-reality, then diagnose them from the log directory alone."""
-    _one_thread()
     from gprobot.gap import diagnosis, recorder
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
@@ -138,7 +136,6 @@ def _test(program: str, world, spec: str, poses, T: float, noise_seed: int) -> l
 
 def evolve_job(job: dict) -> dict:
     """One GP run in the (nominal or corrected) simulator; its best tested in the pseudo-realities."""
-    _one_thread()
     from gprobot.config import GPConfig, RobotConfig
     from gprobot.evolve import run
     from gprobot.gap.recorder import start_poses
@@ -261,47 +258,49 @@ def report(rows, elapsed, median_s) -> None:
     print(f"elapsed {elapsed:.0f} s; GP run median {median_s:.1f} s")
 
 
+def task(t: dict) -> dict:
+    """What a runner worker does with one task: a diagnosis or a GP run (``t["task"]``)."""
+    job = {k: v for k, v in t.items() if k != "task"}
+    return diagnose_job(job) if t["task"] == "diagnose" else evolve_job(job)
+
+
 def main(argv=None) -> int:
-    ap = _common.parser(__doc__.splitlines()[0])
+    ap = _common.parser(__doc__.splitlines()[0], cluster=True)
     ap.add_argument("--rescore", type=Path, default=None, metavar="JSON",
                     help="recompute the tests and verdicts of a saved gap_transfer.json (no new runs)")
+    ap.add_argument("--cache", type=Path, default=None, metavar="DIR",
+                    help="one file per finished diagnosis or GP run, so a stopped run resumes "
+                         "(default runs/gap_transfer[_quick]_cache)")
     a = ap.parse_args(argv)
     if a.rescore:
         return rescore(a.rescore)
+    from gprobot import runner
     st = settings(a.quick)
     T = st["time_limit_s"]
     reals = realities(a.quick, a.seed)
     gp_seeds = [a.seed * 100 + k + 1 for k in range(st["seeds"])]
+    name = "gap_transfer_quick" if a.quick else "gap_transfer"
+    cache = a.cache or _common.ROOT / "runs" / f"{name}_cache"
+    scheduler = a.scheduler or (runner.INLINE if a.workers == 1 else None)
     t0 = time.perf_counter()
-    from tqdm import tqdm
 
     def ev_job(key, spec, s, test_in):
-        return {"key": key, "sim_spec": spec, "gp_seed": s, "test_seed": a.seed * 1000 + 17, "test_in": test_in,
-                "population": st["population"], "generations": st["generations"], "cases": st["cases"],
-                "time_limit_s": T}
-    diags, evo = {}, {}
-    n_runs = len(gp_seeds) * (1 + len(reals))
-    with ProcessPoolExecutor(max_workers=a.workers) as pool, \
-            tqdm(total=n_runs, desc="GP runs", unit="run", file=sys.stderr) as bar:
-        futs = {}
-        for i, r in enumerate(reals):   # diagnoses first: their corrected runs wait on them
-            futs[pool.submit(diagnose_job, {"key": r["name"], "reality": r["spec"], "seed": a.seed * 1000 + i,
-                                            "log_runs": st["log_runs"], "log_s": st["log_s"]})] = "diag"
-        test_all = {r["name"]: r["spec"] for r in reals}
-        for s in gp_seeds:
-            futs[pool.submit(evolve_job, ev_job("nominal", "", s, test_all))] = "evo"
-        while futs:
-            done = next(as_completed(futs))
-            kind = futs.pop(done)
-            res = done.result()
-            if kind == "diag":
-                diags[res["key"]] = res
-                r = next(x for x in reals if x["name"] == res["key"])
-                for s in gp_seeds:
-                    futs[pool.submit(evolve_job, ev_job(res["key"], res["spec"], s, {r["name"]: r["spec"]}))] = "evo"
-            else:
-                evo[(res["key"], res["gp_seed"])] = res
-                bar.update(1)
+        return {"task": "evolve", "key": key, "sim_spec": spec, "gp_seed": s, "test_seed": a.seed * 1000 + 17,
+                "test_in": test_in, "population": st["population"], "generations": st["generations"],
+                "cases": st["cases"], "time_limit_s": T}
+    # phase 1: the diagnoses and the nominal runs (shared by every pseudo-reality) are independent
+    dtasks = [{"task": "diagnose", "key": r["name"], "reality": r["spec"], "seed": a.seed * 1000 + i,
+               "log_runs": st["log_runs"], "log_s": st["log_s"]} for i, r in enumerate(reals)]
+    test_all = {r["name"]: r["spec"] for r in reals}
+    ntasks = [ev_job("nominal", "", s, test_all) for s in gp_seeds]
+    first = runner.run_tasks(task, dtasks + ntasks, cache=cache, desc="diagnoses + nominal GP runs",
+                             scheduler=scheduler, workers=a.workers, threads=1)
+    diags = {d["key"]: d for d in first[:len(dtasks)]}
+    # phase 2: the corrected runs, in the simulators the diagnoses built
+    ctasks = [ev_job(r["name"], diags[r["name"]]["spec"], s, {r["name"]: r["spec"]}) for r in reals for s in gp_seeds]
+    second = runner.run_tasks(task, ctasks, cache=cache, desc="corrected GP runs", unit="run",
+                              scheduler=scheduler, workers=a.workers, threads=1)
+    evo = {(res["key"], res["gp_seed"]): res for res in first[len(dtasks):] + second}
     elapsed = time.perf_counter() - t0
     nominal = [evo[("nominal", s)] for s in gp_seeds]
     rows = [summarise(r, diags[r["name"]], nominal, [evo[(r["name"], s)] for s in gp_seeds], T) for r in reals]
@@ -313,7 +312,6 @@ def main(argv=None) -> int:
            "timing": {"evolve_s_median": float(np.median(evolve_s)), "evolve_s_max": float(np.max(evolve_s)),
                       "diagnose_s": {k: v["diagnose_s"] for k, v in diags.items()},
                       "record_s": {k: v["record_s"] for k, v in diags.items()}}}
-    name = "gap_transfer_quick" if a.quick else "gap_transfer"
     _common.write_json(a.out / f"{name}.json", doc)
     figure(rows, st, a.out / f"{name}.png")
     report(rows, elapsed, float(np.median(evolve_s)))

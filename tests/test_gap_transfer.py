@@ -38,8 +38,9 @@ def test_permutation_test_exact_values():
     assert gt.permutation_two_sided([9, 8, 10, 7], [1, 0, 2, 3]) == pytest.approx(2 / 70)
 
 
-def _run(out: Path, workers: int) -> dict:
-    subprocess.run([sys.executable, str(SCRIPT), "--quick", "--out", str(out), "--workers", str(workers)],
+def _run(out: Path, workers: int, cache: Path | None = None) -> dict:
+    subprocess.run([sys.executable, str(SCRIPT), "--quick", "--out", str(out), "--workers", str(workers),
+                    "--cache", str(cache or out / "cache")],
                    check=True, capture_output=True, text=True, timeout=120)
     assert (out / "gap_transfer_quick.png").stat().st_size > 1000
     return json.loads((out / "gap_transfer_quick.json").read_text())
@@ -67,5 +68,15 @@ def test_quick_run_is_consistent_and_deterministic(tmp_path):
         assert r["diagnosed_right"]
     # the nominal runs are shared: the same best programs under every pseudo-reality
     assert doc["realities"][0]["nominal"]["best"] == doc["realities"][1]["nominal"]["best"]
+    # 2 workers of a local Dask cluster, then 1 (inline, a fresh cache): same --seed, same results
     again = _run(tmp_path / "b", 1)
-    assert again["realities"] == doc["realities"]      # same --seed, other worker count: same results
+    assert again["realities"] == doc["realities"]
+    # one cache file per task: 2 diagnoses + 2 nominal + 2 x 2 corrected GP runs
+    cached = sorted((tmp_path / "a" / "cache").glob("*.json"))
+    assert len(cached) == 2 + st["seeds"] * (1 + 2)
+    # a rerun on the first cache reads every task back (their measured times too: nothing
+    # was run again) and writes the same numbers
+    resumed = _run(tmp_path / "c", 2, cache=tmp_path / "a" / "cache")
+    assert resumed["realities"] == doc["realities"]
+    assert resumed["timing"]["diagnose_s"] == doc["timing"]["diagnose_s"]
+    assert resumed["timing"]["evolve_s_max"] == doc["timing"]["evolve_s_max"]
