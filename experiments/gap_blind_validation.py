@@ -22,6 +22,10 @@ its null differs from the nominal simulator in details only) and ``bridge``
     python experiments/gap_blind_validation.py --generator bridge      # end to end through the bridge
     python experiments/gap_blind_validation.py --quick                 # CI smoke (< 60 s)
 
+The cases (record + diagnose each) are independent tasks on Dask (:mod:`gprobot.runner`,
+``--workers``/``--scheduler``, docs/cluster.md), each seeded by its case and cached one
+file under ``--cache``, so an interrupted validation resumes where it was.
+
 Results: ``OUT/results[_foreign|_bridge][_quick].json`` and figures with the same
 suffix in ``OUT`` (default docs/gap/); ``--quick`` never overwrites the full results.
 A null is *clean* when no effect is named and the verdict is not *unexplained*.
@@ -190,6 +194,34 @@ def run_case(i: int, case: dict, tmp: Path, runs: int, T: float, seed: int, gene
                                   {kk: vv for kk, vv in v.items() if kk not in ("flips", "terms", "per_run_fit")}
                                   for k, v in doc["baseline_mismatch"]["per_part"].items()},
             "closure": doc["closure"]["levels"], "elapsed_s": dt, "steps": doc["logs"]["steps"]}
+
+
+PLANS = {"gprobot": plan, "foreign": foreign_plan, "bridge": bridge_plan}
+
+
+def _case_spec(case: dict) -> str:
+    return case["spec"] if "spec" in case else fx.format_spec(case["effects"])
+
+
+def case_tasks(generator: str, quick: bool, seed: int, small: bool, runs: int, T: float) -> list[dict]:
+    """One runner task per pseudo-reality: the plan's settings and the case's index (the case
+    is seeded by them alone, as in the serial loop), with its spec for the cache's sake."""
+    cases = PLANS[generator](quick, seed, small)
+    return [{"generator": generator, "quick": quick, "small": small, "seed": seed, "runs": runs,
+             "time_limit_s": T, "case": i, "spec": _case_spec(c)} for i, c in enumerate(cases)]
+
+
+def case_task(t: dict) -> dict:
+    """What a runner worker does with one case: draw the plan again, record and diagnose case
+    ``t["case"]`` in a temporary folder of its own."""
+    c = PLANS[t["generator"]](t["quick"], t["seed"], t["small"])[t["case"]]
+    if _case_spec(c) != t["spec"]:
+        raise ValueError(f"case {t['case']} of the plan is {_case_spec(c)!r}, not the task's {t['spec']!r}")
+    with tempfile.TemporaryDirectory() as tmp:
+        r = run_case(t["case"], c, Path(tmp), t["runs"], t["time_limit_s"], t["seed"], t["generator"])
+    # as the results file writes it (numpy scalars as floats), so a case read back from the
+    # cache is the same as one just run
+    return json.loads(json.dumps(r, default=float))
 
 
 def top1(r: dict) -> str:
@@ -373,12 +405,12 @@ def validate(generator: str, a, out: Path) -> dict:
         results = prev["cases"]
         t0 -= prev["score"].get("cases_elapsed_s", 0.0)
     else:
-        cases = {"gprobot": plan, "foreign": foreign_plan, "bridge": bridge_plan}[generator](a.quick, a.seed, a.small)
-        results = []
-        from tqdm import tqdm
-        with tempfile.TemporaryDirectory() as tmp:
-            for i, c in enumerate(tqdm(cases, desc=f"{generator} pseudo-realities", file=sys.stderr)):
-                results.append(run_case(i, c, Path(tmp), runs, T, a.seed, generator))
+        from gprobot import runner
+        cache = Path(a.cache) if a.cache else ROOT / "runs" / "gap_blind_validation_cache"
+        scheduler = a.scheduler or (runner.INLINE if a.workers == 1 else None)
+        results = runner.run_tasks(case_task, case_tasks(generator, a.quick, a.seed, a.small, runs, T), cache=cache,
+                                   desc=f"{generator} pseudo-realities", unit="case", scheduler=scheduler,
+                                   workers=a.workers, threads=1)
     sc = score(results)
     sc["cases_elapsed_s"] = time.perf_counter() - t0
     sc["settings"] = {"generator": generator, "quick": a.quick, "small": a.small, "seed": a.seed,
@@ -420,9 +452,19 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=str(ROOT / "docs" / "gap"))
     ap.add_argument("--no-transfer", action="store_true", help="skip the evolve-and-transfer test")
+    ap.add_argument("--workers", type=int, default=None,
+                    help="worker processes of the local Dask cluster (default: one per core; 1: inline)")
+    ap.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                    help="run the cases on an existing Dask cluster (tcp://HOST:PORT; default $GPROBOT_SCHEDULER, "
+                         "else a local cluster; 'inline': in this process, no Dask); docs/cluster.md")
+    ap.add_argument("--cache", default=None, metavar="DIR",
+                    help="one file per finished case, so a stopped validation resumes "
+                         "(default runs/gap_blind_validation_cache)")
     ap.add_argument("--from-results", default=None, metavar="FILE",
                     help="re-score the cases of an earlier results file (no new diagnoses) and redo the figures")
     a = ap.parse_args(argv)
+    if a.workers is not None and a.workers < 1:
+        ap.error(f"--workers must be at least 1, got {a.workers}")
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     gens = ("gprobot", "foreign") if a.generator == "both" else (a.generator,)
