@@ -24,6 +24,19 @@ from . import kernel
 
 
 @numba.njit(cache=True, nogil=True, fastmath={"contract"})
+def _clip(a, b, t0, t1):
+    """Clip the parameter interval [t0, t1] to where a + b t >= 0 (one half-plane through the
+    apex); an empty result has t0 > t1."""
+    if b > 0.0:
+        return max(t0, -a / b), t1
+    if b < 0.0:
+        return t0, min(t1, -a / b)
+    if a < 0.0:
+        return 1.0, 0.0
+    return t0, t1
+
+
+@numba.njit(cache=True, nogil=True, fastmath={"contract"})
 def cone_range(segments, px, py, ax, ay, cos_h, sin_h, max_t):
     """Distance (m) from the apex (px, py) to the nearest wall point within ``half`` of the
     unit axis (ax, ay) (``cos_h``, ``sin_h`` of the half-angle, below 90 deg), brute force
@@ -38,25 +51,9 @@ def cone_range(segments, px, py, ax, ay, cos_h, sin_h, max_t):
         qy = segments[k, 1] - py
         ex = segments[k, 2] - segments[k, 0]
         ey = segments[k, 3] - segments[k, 1]
-        t0 = 0.0
-        t1 = 1.0
         # inside iff cross(u1, X) >= 0 and cross(X, u2) >= 0, X = q + t e
-        a = u1x * qy - u1y * qx
-        b = u1x * ey - u1y * ex
-        if b > 0.0:
-            t0 = max(t0, -a / b)
-        elif b < 0.0:
-            t1 = min(t1, -a / b)
-        elif a < 0.0:
-            continue
-        a = qx * u2y - qy * u2x
-        b = ex * u2y - ey * u2x
-        if b > 0.0:
-            t0 = max(t0, -a / b)
-        elif b < 0.0:
-            t1 = min(t1, -a / b)
-        elif a < 0.0:
-            continue
+        t0, t1 = _clip(u1x * qy - u1y * qx, u1x * ey - u1y * ex, 0.0, 1.0)
+        t0, t1 = _clip(qx * u2y - qy * u2x, ex * u2y - ey * u2x, t0, t1)
         if t0 > t1:
             continue
         ee = ex * ex + ey * ey
