@@ -315,14 +315,7 @@ json.dump(out, sys.stdout)
 
 def test_a_run_does_not_depend_on_the_thread_count():
     """Run in a child that numba lets use 2 threads, whatever this process was limited to."""
-    import json
-    import os
-    import subprocess
-    import sys
-    env = dict(os.environ, NUMBA_NUM_THREADS="2")
-    proc = subprocess.run([sys.executable, "-c", _THREADS_SCRIPT], env=env, capture_output=True, text=True,
-                          timeout=600)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    out = json.loads(proc.stdout)
+    from two_threads import run_with_two_threads
+    out = run_with_two_threads(_THREADS_SCRIPT)
     assert out["2"]["asked"] == [2] and 1 in out["1"]["asked"]    # numba really was set to 2 threads, then 1
     assert out["1"]["history"] == out["2"]["history"]

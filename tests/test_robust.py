@@ -198,13 +198,8 @@ json.dump(out, sys.stdout)
 
 def test_same_seed_same_run_for_any_thread_count():
     """In a child that numba lets use 2 threads, whatever this process was limited to."""
-    import os
-    import subprocess
-    env = dict(os.environ, NUMBA_NUM_THREADS="2")
-    proc = subprocess.run([sys.executable, "-c", _THREADS_SCRIPT], env=env, capture_output=True, text=True,
-                          timeout=600)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    out = json.loads(proc.stdout)
+    from two_threads import run_with_two_threads
+    out = run_with_two_threads(_THREADS_SCRIPT)
     assert out["2,7"]["asked"] == [2] and 1 in out["1,7"]["asked"]     # really 2 threads, then 1
     assert out["1,7"]["history"] == out["2,7"]["history"]
     assert out["1,8"]["history"] != out["1,7"]["history"]
