@@ -34,7 +34,7 @@ if str(ROOT) not in sys.path:          # run as `python experiments/x.py` from a
 FIGURES = ROOT / "figures"
 INDIVIDUALS = Path(__file__).resolve().parent / "individuals"
 
-from gprobot.fitness import CIRCLING_RS, strict_success  # noqa: E402  (one definition of a circler)
+from gprobot.fitness import CIRCLING_RS, strict_success  # noqa: E402,F401  (one definition of a circler; scripts read C.CIRCLING_RS)
 
 
 # --------------------------------------------------------------------------- fitness seam

@@ -27,7 +27,6 @@ import json
 import platform
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -60,8 +59,6 @@ def main(argv=None) -> int:
     if args.quick and not out.stem.endswith("_quick"):
         out = out.with_name(out.stem + "_quick" + out.suffix)      # never overwrite the full results
     logs = Path(args.logs) if args.logs else Path(tempfile.mkdtemp(prefix="gprobot-campaign-"))
-    t0 = time.time()
-
     from tqdm import tqdm
     bar = tqdm(total=n, unit="fault", file=sys.stderr, mininterval=2.0)
 

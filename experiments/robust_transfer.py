@@ -270,7 +270,6 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     size = "tiny" if a.tiny else "quick" if a.quick else "full" if a.full else "reduced"
     st = settings(size)
-    T = st["time_limit_s"]
     reals = realities(st, a.seed)
     gp_seeds = [a.seed * 100 + k + 1 for k in range(st["seeds"])]
     test_seed = a.seed * 1000 + 17

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from gprobot import evolve, tree
+from gprobot import evolve
 from gprobot.interpreter import EDG_M, MSD_M, Controller, Program, execute
 import strategies
 from reference_interpreter import GROUPS, Reference

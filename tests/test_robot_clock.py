@@ -11,7 +11,6 @@ import pytest
 
 from gprobot import cli
 from gprobot.b21 import lockstep
-from gprobot.b21 import rflex as r
 from gprobot.b21.baseclock import BaseClockError, measure_clock
 from gprobot.b21.bridge import Bridge
 from gprobot.b21.emulator import Emulator

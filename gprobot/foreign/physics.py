@@ -37,7 +37,7 @@ N_RP = 13
 
 # the end reasons' names and codes are the shared run-log vocabulary, not physics
 from ..outcome import REASON_BUMP, REASON_SONAR, REASON_TIME  # noqa: E402,F401
-from ..outcome import SIM_REASONS as REASONS  # noqa: E402
+from ..outcome import SIM_REASONS as REASONS  # noqa: E402,F401 (REASONS[code] names a code)
 
 _M1 = np.uint64(0xFF51AFD7ED558CCD)      # MurmurHash3's fmix64 constants
 _M2 = np.uint64(0xC4CEB9FE1A85EC53)

@@ -27,7 +27,7 @@ from numba import prange
 from .. import interpreter
 from ..fitness import case_raw_fitness
 from ..outcome import REASON_BUMP, REASON_SONAR, REASON_TIME  # noqa: F401 (kernel.REASON_*: the sim's codes)
-from ..outcome import SIM_REASONS as REASONS
+from ..outcome import SIM_REASONS as REASONS  # noqa: F401 (kernel.REASONS[code] names a code)
 from . import effects as fx_
 from .raycast import cast_ray, incidence_rad, nearest_wall_m
 
