@@ -1,7 +1,6 @@
 """experiments/gap_transfer.py: the transfer test of the gap diagnosis (--quick, and its statistics)."""
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -9,15 +8,13 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-SCRIPT = ROOT / "experiments" / "gap_transfer.py"
+import experiment_scripts  # noqa: E402  (tests/: the experiments' module loader)
+
+SCRIPT = experiment_scripts.EXPERIMENTS / "gap_transfer.py"
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location("gap_transfer", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return experiment_scripts.load("gap_transfer")
 
 
 def test_fisher_matches_known_values():

@@ -2,7 +2,6 @@
 cached one file per case, the same results on a cluster, inline and from the cache."""
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -10,15 +9,13 @@ import pytest
 
 from gprobot import runner
 
-ROOT = Path(__file__).resolve().parents[1]
-SCRIPT = ROOT / "experiments" / "gap_blind_validation.py"
+import experiment_scripts  # noqa: E402  (tests/: the experiments' module loader)
+
+SCRIPT = experiment_scripts.EXPERIMENTS / "gap_blind_validation.py"
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location("gap_blind_validation", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return experiment_scripts.load("gap_blind_validation")
 
 
 @pytest.mark.parametrize("generator", ["gprobot", "foreign", "bridge"])
