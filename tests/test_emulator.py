@@ -55,6 +55,16 @@ def emu_port(request):
     emu.stop()
 
 
+@pytest.fixture
+def lockstep_port():
+    """An emulator on the virtual clock and a host port to it (tests that need no other transport)."""
+    emu = Emulator("corridor", transport="lockstep")
+    port = open_port(emu, emu.start())
+    yield emu, port
+    port.close()
+    emu.stop()
+
+
 DEADLINE_S = 20.0        # real time: generous; conditions are waited for, never assumed after a sleep
 VIRTUAL_DEADLINE_S = 5.0  # lockstep: robot seconds
 
@@ -170,21 +180,15 @@ def test_firmware_failsafe_stops_a_silent_host():
         emu.stop()
 
 
-def test_bare_escape_and_out_of_range_commands_are_refused():
-    emu = Emulator("corridor", transport="lockstep")
-    url = emu.start()
-    try:
-        port = open_port(emu, url)
-        if True:
-            port.write(r.brake_release())
-            data = struct.pack(">BIIIB", 1, 0x1B05, 100000, 35000, 1)      # a bare 0x1B in the velocity
-            body = bytes((r.MOT_PORT, 0, r.MOT_AXIS_SET_DIR, len(data))) + data
-            port.write(b"\x1b\x02" + body + bytes((r.checksum(body),)) + b"\x1b\x03")
-            port.write(r.axis_set_dir(0, r.m_to_raw(2.0), 51500, 30000))     # 2 m/s: not a B21
-            sync(port)                                                      # both were handled
-            assert emu.misparsed == 1 and emu.rejected == 1 and emu.cmd == [0.0, 0.0]
-    finally:
-        emu.stop()
+def test_bare_escape_and_out_of_range_commands_are_refused(lockstep_port):
+    emu, port = lockstep_port
+    port.write(r.brake_release())
+    data = struct.pack(">BIIIB", 1, 0x1B05, 100000, 35000, 1)      # a bare 0x1B in the velocity
+    body = bytes((r.MOT_PORT, 0, r.MOT_AXIS_SET_DIR, len(data))) + data
+    port.write(b"\x1b\x02" + body + bytes((r.checksum(body),)) + b"\x1b\x03")
+    port.write(r.axis_set_dir(0, r.m_to_raw(2.0), 51500, 30000))     # 2 m/s: not a B21
+    sync(port)                                                      # both were handled
+    assert emu.misparsed == 1 and emu.rejected == 1 and emu.cmd == [0.0, 0.0]
 
 
 @pytest.mark.realtime
@@ -237,20 +241,14 @@ def test_faults_change_what_the_host_sees(emu_port):
             port.read(100)
 
 
-def test_stall_gets_a_ground_truth_detection_time():
-    emu = Emulator("corridor", transport="lockstep")
-    url = emu.start()
-    try:
-        port = open_port(emu, url)
-        if True:
-            port.write(r.odometry_request() + r.dio_request() + r.sonar_run(True))
-            read_until(port, lambda pk, f: all_streams([r.parse(p) for p in pk]))
-            rec = emu.inject(Fault("stall", params={"stream": "odometry"}))
-            read_until(port, lambda pk, f: rec.t_detectable is not None)
-            last_odo = float(np.min(emu.last_odo))   # the older axis
-            assert rec.t_detectable == pytest.approx(last_odo + 0.35, abs=1e-9)
-    finally:
-        emu.stop()
+def test_stall_gets_a_ground_truth_detection_time(lockstep_port):
+    emu, port = lockstep_port
+    port.write(r.odometry_request() + r.dio_request() + r.sonar_run(True))
+    read_until(port, lambda pk, f: all_streams([r.parse(p) for p in pk]))
+    rec = emu.inject(Fault("stall", params={"stream": "odometry"}))
+    read_until(port, lambda pk, f: rec.t_detectable is not None)
+    last_odo = float(np.min(emu.last_odo))   # the older axis
+    assert rec.t_detectable == pytest.approx(last_odo + 0.35, abs=1e-9)
 
 
 def test_parse_fault():
