@@ -23,7 +23,7 @@ from typing import Callable
 import numpy as np
 
 from . import evolve, tree
-from .config import RobotConfig
+from .config import RobotConfig, SonarConfig
 # CIRCLING_RS (R_s above it in any case marks a circler) is defined once, in gprobot.fitness;
 # survivors cluster at R_s ~ 1 with a thin spread below, so the experiments also report the
 # counts at 0.1 ... 0.9 (docs/results.md).
@@ -88,7 +88,7 @@ class SampleResult:
 def sample(n: int = 3750, seed: int = 0, world: str = "corridor", cases: int = 3, fitness: str = "sqrt",
            min_depth: int = 2, max_depth: int = 6, robot: RobotConfig = RobotConfig(),
            effects: str = "none", threads: int | None = None, chunk: int = 375,
-           progress: Callable[[int], None] | None = None) -> SampleResult:
+           progress: Callable[[int], None] | None = None, sonar: SonarConfig = SonarConfig()) -> SampleResult:
     """Draw ``n`` ramped half-and-half individuals from ``seed`` and evaluate them.
 
     The individuals are those of ``ramped_half_and_half(make_rng(seed), n, ...)``; they
@@ -100,7 +100,7 @@ def sample(n: int = 3750, seed: int = 0, world: str = "corridor", cases: int = 3
         raise ValueError(f"n must be an integer >= 1, got {n!r}")
     if not (isinstance(chunk, int) and chunk >= 1):
         raise ValueError(f"chunk must be an integer >= 1, got {chunk!r}")
-    sim = Simulator(world, cases=cases, robot=robot, fitness=fitness, effects=effects, threads=threads)
+    sim = Simulator(world, cases=cases, robot=robot, sonar=sonar, fitness=fitness, effects=effects, threads=threads)
     pop = evolve.ramped_half_and_half(evolve.make_rng(seed), int(n), min_depth, max_depth)
     c = sim.n_cases
     raw = np.zeros(n)
