@@ -142,6 +142,40 @@ class GPConfig:
             raise ValueError(f"GPConfig.duplicate_retries must be an integer >= 0, got {self.duplicate_retries!r}")
 
 
+@dataclass(frozen=True)
+class SimPreset:
+    """A named simulator setting (``--sim NAME``): the robot, the sonar beam and the environment.
+
+    The paper does not give its simulator's rays per sonar, beam width, sonar origin or exact
+    geometry; a preset fixes one reading of them (``docs/calibration.md``).  ``env`` is the
+    environment used where the command is given no ``--env``.
+    """
+
+    name: str
+    description: str
+    robot: RobotConfig = RobotConfig()
+    sonar: SonarConfig = SonarConfig()
+    env: str = DEFAULT_ENV
+
+
+#: the named simulator settings, ``--sim NAME`` (``default``: the values above)
+SIM_PRESETS: dict[str, SimPreset] = {
+    "default": SimPreset("default", "the conventions: 5 rays over +-15 deg per sonar, readings from the "
+                                    "robot's centre, envs/corridor.json"),
+}
+
+#: the preset the commands use when none is given
+DEFAULT_SIM = "default"
+
+
+def sim_preset(name: str) -> SimPreset:
+    """The preset called ``name``; ValueError naming the known ones otherwise."""
+    try:
+        return SIM_PRESETS[name]
+    except (KeyError, TypeError):
+        raise ValueError(f"unknown simulator preset {name!r} (known: {', '.join(SIM_PRESETS)})") from None
+
+
 def to_dict(cfg: Any) -> dict:
     return dataclasses.asdict(cfg)
 
