@@ -1,4 +1,4 @@
-"""Fault campaign (issues 5 and 11): random faults injected into emulated B21r runs.
+"""Fault campaign (docs/robot.md §8): random faults injected into emulated B21r runs.
 
 Each fault gets one short fitness case of the paper's best small individual,
 driven by the real bridge against the emulator - by default in lockstep on a

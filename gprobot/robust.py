@@ -1,4 +1,4 @@
-"""Robust evaluation: one individual across a set of simulator configurations (issue 15).
+"""Robust evaluation: one individual across a set of simulator configurations (seed 003's evaluation across 27 simulators; docs/robust.md).
 
 A *configuration* is a tuple of effects (``gprobot.sim.effects``) switched on in
 the simulator; a *configuration set* is what ``gprobot evolve --robust SPEC``

@@ -1,4 +1,4 @@
-"""Run logs, format version 1: write and read (``shared/spec/runlog.md``).
+"""Run logs, format version 1: write and read (``docs/runlog.md``).
 
 One fitness case driven by one controller = one ``.jsonl`` file: a header
 line, one step line per control period in which the controller ran, and an

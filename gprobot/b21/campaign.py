@@ -61,8 +61,8 @@ PROGRAM = "(IFLTE FR FL TL TR)"     # the paper's best small individual: it surv
 
 
 def target_s(kind: str, th: GuardThresholds, robot: config.RobotConfig, lockstep: bool = False) -> float:
-    """Latency targets: issue 11 (lockstep): one control period from the moment the fault is
-    detectable, for every kind; issue 5 (real time): one period for events, 150 ms otherwise."""
+    """Latency targets (docs/robot.md §8): in lockstep, one control period from the moment the
+    fault is detectable, for every kind; in real time, one period for events, 150 ms otherwise."""
     if lockstep:
         return robot.control_period_s
     return robot.control_period_s if kind in EVENT_KINDS else 0.150

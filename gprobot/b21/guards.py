@@ -109,13 +109,13 @@ class GuardThresholds:
     bad_packet_burst: int = 5            # this many bad frames (checksum, length, escape) ...
     bad_packet_window_s: float = 1.0     # ... within this window = a corrupted link (choice)
     command_timeout_s: float = 0.25      # armed but no fresh command: 2.5 control periods; tighter than
-                                         # the 0.5 s of ROS diff_drive_controller / Player deadstop (4.5)
-    overrun_factor: float = 1.0          # the controller must finish within 1 control period (issue 5)
+                                         # the 0.5 s of ROS diff_drive_controller / Player deadstop (docs/rflex.md 4.5)
+    overrun_factor: float = 1.0          # the controller must finish within 1 control period (docs/robot.md §4)
     hello_timeout_s: float = 2.0         # all streams must start within this after opening, else not a B21r
     watchdog_tick_s: float = 0.01        # the watchdog's period; bounds the time-based detection delay
     stop_repeat_s: float = 0.10          # while latched, repeat stop (a lost stop frame is resent)
     read_timeout_s: float = 0.02         # serial read timeout, wall s (the reader wakes at least this often)
-    write_timeout_s: float = 0.10        # wall s; research 4.6(6): a stuck write must not defeat the watchdog
+    write_timeout_s: float = 0.10        # wall s; a stuck write must not defeat the watchdog (docs/rflex.md 4.6)
     max_turn_rps: float = 40 * DEG       # hard limit: the paper's rotation rate (3.1)
     max_speed_mps: float = 0.10          # hard limit: the paper's constant speed (3.1)
     reposition_clear_m: float = 0.40     # while repositioning, sonars facing the travel must stay above this

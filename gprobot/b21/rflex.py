@@ -1,9 +1,9 @@
 """The rFLEX protocol of the RWI B21r base: a pure codec and framer (no port).
 
 Bytes in, packets out, and back.  Nothing here touches a port or a clock, so
-all of it is tested by feeding bytes (``tests/test_rflex.py``).  Sources are
-in ``shared/research/rflex-and-b21-serial.md`` (section numbers below), which
-cites Player's ``rflex`` driver, the ROS ``rflex`` package and CARMEN.
+all of it is tested by feeding bytes (``tests/test_rflex.py``).  The facts and
+their sources (Player's ``rflex`` driver, the ROS ``rflex`` package, CARMEN)
+are in ``docs/rflex.md``; the section numbers below are its sections.
 
 Frame (1.2)::
 
