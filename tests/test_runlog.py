@@ -95,12 +95,17 @@ def test_missing_end_line_is_incomplete(tmp_path):
     assert any("no end line" in w for w in log.warnings)
 
 
+def rewrite_line(path, index, edit):
+    """Replace line ``index`` (0 = the header) of a log by ``edit(line)``."""
+    lines = path.read_text().splitlines()
+    lines[index] = edit(lines[index])
+    path.write_text("\n".join(lines) + "\n")
+
+
 def test_garbage_line_names_file_and_line(tmp_path):
     p = tmp_path / "bad.jsonl"
     write_case(p, n=4)
-    lines = p.read_text().splitlines()
-    lines[2] = "this is not json"
-    p.write_text("\n".join(lines) + "\n")
+    rewrite_line(p, 2, lambda line: "this is not json")
     with pytest.raises(UsageError, match=r"bad\.jsonl:3"):
         read_runlog(p)
 
@@ -108,11 +113,12 @@ def test_garbage_line_names_file_and_line(tmp_path):
 def test_bad_step_values_are_errors(tmp_path):
     p = tmp_path / "badstep.jsonl"
     write_case(p, n=3)
-    lines = p.read_text().splitlines()
-    obj = json.loads(lines[1])
-    obj["sonar"] = obj["sonar"][:23]
-    lines[1] = json.dumps(obj)
-    p.write_text("\n".join(lines) + "\n")
+
+    def short_sonar(line):
+        obj = json.loads(line)
+        obj["sonar"] = obj["sonar"][:23]
+        return json.dumps(obj)
+    rewrite_line(p, 1, short_sonar)
     with pytest.raises(UsageError, match=r"badstep\.jsonl:2.*sonar"):
         read_runlog(p)
 
