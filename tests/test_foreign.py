@@ -194,6 +194,24 @@ def test_sensing_effects_change_what_they_should():
     assert np.all(dead[:, 4] == 1.234) and np.array_equal(np.delete(dead, 4, 1), np.delete(nom, 4, 1))
 
 
+def test_side_lobe_and_absorption_change_what_they_should():
+    env, poses = _poses()
+    nom = np.array([_fire(env, p, "none") for p in poses])
+    side = np.array([_fire(env, p, "side_lobe:angle_deg=30,range_m=1.0") for p in poses])
+    # only ever shorter, and only to an echo nearer than the lobe's range (from the centre)
+    assert np.all(side <= nom) and np.mean(side < nom - 0.05) > 0.02
+    assert np.all(side[side < nom - 1e-9] <= 1.0 + C.RADIUS_M + 0.001)     # + the 1 mm rounding
+    never = np.array([_fire(env, p, "side_lobe:angle_deg=30,range_m=1.0,p=0") for p in poses])
+    assert np.array_equal(never, nom)
+    absorbed = np.array([_fire(env, p, "absorption:range_m=2.0,exponent=2") for p in poses])
+    lost = (absorbed >= C.SONAR_MAX_M) & (nom < C.SONAR_MAX_M)
+    # echoes go missing (a reading gets longer or is lost), never appear; near walls are still
+    # heard (unless grazing), every wall beyond the head-on range is lost
+    assert np.all(absorbed >= nom) and lost.any()
+    assert np.mean(absorbed[nom < 0.8] == nom[nom < 0.8]) > 0.95
+    assert np.all(lost[(nom > 2.0 + C.RADIUS_M + 0.01) & (nom < C.SONAR_MAX_M)])
+
+
 def test_dead_sonar_constant_over_a_run(tmp_path):
     paths = generate([CENTRING], "dead_sonar:index=12", 1, tmp_path / "d", time_limit_s=20.0)
     lg = runlog.read_runlog(paths[0])

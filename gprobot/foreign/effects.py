@@ -33,6 +33,11 @@ dead_sonar     out of library: sonar ``index`` (1-based) always reads stuck_m
                (0 = no echo, i.e. the maximum)
 lobe           out of library: the beam's sensitivity falls off the axis; a ray at
                angle phi from it echoes only within 5 m * 2^-(phi / width_deg)^2
+side_lobe      out of library: two side lobes at +-angle_deg off the axis; each echoes
+               (with probability p per ping) from a surface nearer than range_m, and
+               the reading is the nearer of that echo and the main lobe's
+absorption     out of library: the walls absorb sound, more at oblique incidence; a ray
+               at incidence a echoes only from within range_m * cos(a)^exponent
 =============  ===============================================================
 
 Spec strings use gprobot's syntax: ``name:param=value,param=value;name2:...``
@@ -69,7 +74,12 @@ SPEED_DECAY = 14    # fraction per minute
 ROT_ACC = 15        # rad/s^2, 0 = unlimited
 TRANS_ACC = 16      # m/s^2, 0 = unlimited
 LOBE_WIDTH = 17     # off-axis angle (rad) at which the detection range halves; 0 = off
-N_FX = 18
+SIDE_ANGLE = 18     # side lobes' angle off the axis (rad)
+SIDE_RANGE = 19     # a side lobe echoes only from surfaces nearer than this (m); 0 = off
+SIDE_P = 20         # probability per ping and lobe that a side-lobe echo is heard
+ABSORB_RANGE = 21   # head-on detection range of an absorbing wall (m); 0 = off
+ABSORB_EXP = 22     # the detection range falls as cos(incidence) ** this
+N_FX = 23
 
 ODOMETRY_PARAMS = ("distance", "heading")
 
@@ -295,9 +305,43 @@ class Lobe(Effect):
         fx[LOBE_WIDTH] = self.width_deg * DEG
 
 
+@dataclass(frozen=True)
+class SideLobe(Effect):
+    """Secondary lobes of the transducer (the Polaroid 6500's first side lobes sit near
+    +-30 deg at some -15 dB): a near wall off the axis answers through them."""
+
+    name: ClassVar[str] = "side_lobe"
+    in_library: ClassVar[bool] = False
+    ranges: ClassVar[dict] = {"angle_deg": (18.0, 45.0), "range_m": (0.2, 3.0), "p": (0.0, 1.0)}
+    angle_deg: float = 30.0
+    range_m: float = 1.2
+    p: float = 1.0
+
+    def apply(self, fx):
+        fx[SIDE_ANGLE] = self.angle_deg * DEG
+        fx[SIDE_RANGE] = self.range_m
+        fx[SIDE_P] = self.p
+
+
+@dataclass(frozen=True)
+class Absorption(Effect):
+    """Sound-absorbing walls (curtains, foam, painted plaster): the echo's strength falls
+    with the distance and with the incidence angle, so far oblique walls go unheard."""
+
+    name: ClassVar[str] = "absorption"
+    in_library: ClassVar[bool] = False
+    ranges: ClassVar[dict] = {"range_m": (0.5, SONAR_MAX_M), "exponent": (0.5, 8.0)}
+    range_m: float = 3.0
+    exponent: float = 2.0
+
+    def apply(self, fx):
+        fx[ABSORB_RANGE] = self.range_m
+        fx[ABSORB_EXP] = self.exponent
+
+
 EFFECTS: dict[str, type[Effect]] = {c.name: c for c in (
     Specular, Beam, Noise, Ring, Blind, Latency, TurnGain, Speed, Accel, Odometry, Crosstalk, DeadSonar,
-    Lobe)}
+    Lobe, SideLobe, Absorption)}
 EFFECT_NAMES: tuple[str, ...] = tuple(EFFECTS)
 
 

@@ -142,6 +142,8 @@ def _echo(segs, px, py, dx, dy, t, seg, max_t, fx, key, s, i, j):
     """Range this ray reports after the blind zone and the specular loss (max_t = none)."""
     if seg < 0 or t < fx[E.BLIND_MIN]:
         return max_t
+    if fx[E.ABSORB_RANGE] > 0.0 and t > fx[E.ABSORB_RANGE] * math.cos(incidence(segs, seg, dx, dy)) ** fx[E.ABSORB_EXP]:
+        return max_t                      # absorbed: too weak to be heard at this range and angle
     crit = fx[E.SPEC_CRIT]
     if crit >= 0.5 * math.pi:
         return t
@@ -197,6 +199,21 @@ def sonar_range(segs, x, y, c, s_, i, rays, rp, fx, key, s, salt):
                 r = max_t
         if r < best:
             best = r
+    side = fx[E.SIDE_RANGE]
+    if side > 0.0:                         # the two side lobes: near echoes only
+        for q in range(2):
+            a = fx[E.SIDE_ANGLE] * (1.0 if q == 0 else -1.0)
+            ca = math.cos(a)
+            sa_ = math.sin(a)
+            lx = ax * ca - ay * sa_
+            ly = ax * sa_ + ay * ca
+            dx = c * lx - s_ * ly
+            dy = s_ * lx + c * ly
+            t, seg = cast(segs, px, py, dx, dy, side)
+            if seg >= 0 and uniform(key, s, i + salt, 200 + q, 5) < fx[E.SIDE_P]:
+                r = _echo(segs, px, py, dx, dy, t, seg, max_t, fx, key, s, i + salt, 200 + q)
+                if r < side and r < best:
+                    best = r
     sa = fx[E.NOISE_ABS]
     sr = fx[E.NOISE_REL]
     if best < max_t and (sa > 0.0 or sr > 0.0):
