@@ -1,0 +1,541 @@
+"""Fitting the learned effect from run logs, and judging it on held-out runs.
+
+:func:`fit` builds the tables of :mod:`gprobot.sim.learned` from the TRAINING
+logs only, against a *base* simulator (the nominal one plus whatever library
+effects the diagnosis identified), with the diagnosis's own replay
+(:func:`replay.predict_sonar` at the logged poses, :func:`replay.motion_residual`
+one period ahead).  :func:`fallback` is what ``gprobot diagnose`` calls when a
+part stays *unexplained*: fit, write the file, and report the held-out closure at
+every level next to the best library fit.  :func:`prediction_quality` scores
+predictions in the terms of seed 000 (R^2 of the next pose's displacement and of
+the readings).
+"""
+from __future__ import annotations
+
+import math
+import tempfile
+from pathlib import Path
+from typing import Sequence
+
+import numba
+import numpy as np
+from numba import prange
+
+from ..sim import effects as fx_mod
+from ..sim import kernel
+from ..sim import learned as L
+from . import closure, replay
+
+#: bins of the sensing tables (choices, docs/learned.md): the simulated reading (m, from the
+#: centre; the last bin is "no echo"), the axis incidence (rad; then "no wall"), and the
+#: periods a command has been in force
+RANGE_EDGES_M = (0.6, 0.9, 1.3, 1.8, 2.5, 3.5)
+INCIDENCE_EDGES_DEG = (20.0, 40.0, 60.0)
+IN_FORCE_EDGES = (1.0, 2.0, 3.0, 5.0, 8.0)
+NEIGHBOUR_MARGIN_M = 0.10     # a neighbour "sees much nearer" when shorter by this much
+N_QUANTILES = 16
+#: a reading within this of its own simulated reading comes from it; within NB_TOL of a
+#: neighbour's (and not its own), from that neighbour; beyond ABS_FROM of every source,
+#: an absolute value (dead sonar, lost echo)
+SELF_TOL_M = 0.10
+NB_TOL_M = 0.05
+ABS_FROM_M = 0.30
+MIN_CELL = 40                 # samples a cell needs before it stands on its own (else backs off)
+MIN_MOTION_CELL = 100
+MOTION_Z = 3.0                # a cell's mean residual motion is kept when |mean| > z * its s.e.
+#: closed-loop re-runs of each held-out case under the learned effect (noise seeds seed..seed+K-1):
+#: the behaviour levels compare their mean with the log
+BEHAVIOUR_SEEDS = 5
+
+
+@numba.njit(cache=True, parallel=True)
+def _cells(world, poses, sim, rays, radius, max_tr, fx, out):
+    """The learned sensing cell of every (row, sonar), as the kernel computes it."""
+    n, m = sim.shape
+    for k in prange(n):
+        c = math.cos(poses[k, 2])
+        s = math.sin(poses[k, 2])
+        for i in range(m):
+            inc = L.axis_incidence(world, poses[k, 0], poses[k, 1], c, s, rays, i, radius, max_tr)
+            out[k, i] = L.sensing_cell(fx, sim[k], i, inc)
+
+
+@numba.njit(cache=True)
+def _motion_cells(cmd, starts, fx, out):
+    """The learned motion cell of every row, from the command history (the kernel's rule)."""
+    state = np.zeros(2)
+    for j in range(starts.shape[0] - 1):
+        for k in range(starts[j], starts[j + 1]):
+            prev, inforce = L.history(cmd[k], k - starts[j], state)
+            out[k] = L.motion_cell(fx, cmd[k], prev, inforce)
+
+
+@numba.njit(cache=True)
+def _windows_learned(poses, wv, cells, starts, dt, horizon, fx, out):
+    """As :func:`replay.motion_residuals`, with the learned motion piece after each move
+    (``cells``: each row's motion cell, :func:`_motion_cells`)."""
+    p = np.empty(3)
+    for k in range(out.shape[0]):
+        out[k, 0] = np.nan
+        out[k, 1] = np.nan
+        out[k, 2] = np.nan
+    for j in range(starts.shape[0] - 1):
+        k = starts[j]
+        while k + horizon <= starts[j + 1] - 1:
+            p[0] = poses[k, 0]
+            p[1] = poses[k, 1]
+            p[2] = poses[k, 2]
+            for t in range(k, k + horizon):
+                kernel.move(p, wv[t, 0], wv[t, 1], dt)
+                L.shift(fx, p, wv[t, 0] * dt, cells[t])
+            e = k + horizon
+            ex = poses[e, 0] - p[0]
+            ey = poses[e, 1] - p[1]
+            c = math.cos(poses[k, 2])
+            s = math.sin(poses[k, 2])
+            out[k, 0] = c * ex + s * ey
+            out[k, 1] = -s * ex + c * ey
+            d = poses[e, 2] - p[2]
+            out[k, 2] = math.atan2(math.sin(d), math.cos(d))
+            k += horizon
+
+
+@numba.njit(cache=True, parallel=True)
+def _expected(world, poses, sim, rays, radius, max_tr, fx, out):
+    """The learned model's expected reading of every (row, sonar) (its point prediction)."""
+    n, m = sim.shape
+    b = L._N_PARAMS
+    nq = int(fx[b + L.H_NQ])
+    base = b + int(fx[b + L.H_SENS])
+    maxr = fx[b + L.H_MAXR]
+    for k in prange(n):
+        c = math.cos(poses[k, 2])
+        s = math.sin(poses[k, 2])
+        for i in range(m):
+            inc = L.axis_incidence(world, poses[k, 0], poses[k, 1], c, s, rays, i, radius, max_tr)
+            cell = L.sensing_cell(fx, sim[k], i, inc)
+            at = base + cell * (L.N_MODES + 2 * nq)
+            mr = 0.0
+            ma = 0.0
+            for q in range(nq):
+                mr += fx[at + L.N_MODES + q] / nq
+                ma += fx[at + L.N_MODES + nq + q] / nq
+            v = fx[at + L.MODE_ABS] * ma
+            for mode in range(L.N_MODES - 1):
+                o = (0, -1, 1, -2, 2)[mode]
+                v += fx[at + mode] * (sim[k, (i + o + m) % m] + mr)
+            out[k, i] = min(max(v, 0.0), maxr)
+
+
+def _header_tables(n_sonars: int, max_reading_m: float) -> dict:
+    return {"n_sonars": n_sonars, "neighbour_bins": 3, "n_quantiles": N_QUANTILES,
+            "neighbour_margin_m": NEIGHBOUR_MARGIN_M, "max_reading_m": float(max_reading_m),
+            "range_edges_m": np.array(RANGE_EDGES_M + (max_reading_m - 1e-6,)),
+            "incidence_edges_rad": np.radians(INCIDENCE_EDGES_DEG),
+            "in_force_edges": np.array(IN_FORCE_EDGES), "sensing": None, "motion": None}
+
+
+def _fx_with(base_fx: np.ndarray, tables: dict) -> np.ndarray:
+    return np.concatenate([base_fx[:fx_mod.N_PARAMS], L.pack_tail(tables)])
+
+
+def _dims(t: dict) -> tuple[int, int, int, int]:
+    return (t["n_sonars"], len(t["range_edges_m"]) + 1, len(t["incidence_edges_rad"]) + 2, t["neighbour_bins"])
+
+
+def _group_quantiles(key: np.ndarray, val: np.ndarray, n_keys: int, nq: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per key: the count and the nq quantiles (levels (k+0.5)/nq, linear) of its values."""
+    order = np.lexsort((val, key))
+    k, v = key[order], val[order]
+    counts = np.bincount(k, minlength=n_keys)
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    lev = (np.arange(nq) + 0.5) / nq
+    out = np.zeros((n_keys, nq))
+    has = np.flatnonzero(counts)
+    pos = lev[None, :] * (counts[has, None] - 1)
+    lo = np.floor(pos).astype(np.int64)
+    hi = np.minimum(lo + 1, counts[has, None] - 1)
+    f = pos - lo
+    a = first[has, None]
+    out[has] = v[a + lo] * (1.0 - f) + v[a + hi] * f
+    return counts, out
+
+
+def _sources(Lg: np.ndarray, S: np.ndarray, maxr: float) -> tuple[np.ndarray, np.ndarray]:
+    """The source of each reading (0 self, 1-4 a neighbour, 5 absolute) and its residual."""
+    ns = S.shape[1]
+    idx = np.arange(ns)
+    E = np.stack([Lg - S[:, (idx + o) % ns] for o in L.MODE_OFFSETS], axis=0)     # (5, n, 24)
+    both_max = (Lg >= maxr - 1e-6) & (S >= maxr - 1e-6)
+    E[0][both_max] = 0.0
+    a = np.abs(E)
+    nb = 1 + np.argmin(a[1:], axis=0)
+    nb_err = np.take_along_axis(a, nb[None], axis=0)[0]
+    mode = np.full(Lg.shape, L.MODE_ABS, dtype=np.int64)
+    mode[a[0] <= ABS_FROM_M] = 0
+    from_nb = (a[0] > SELF_TOL_M) & (nb_err <= NB_TOL_M)
+    mode[from_nb] = nb[from_nb]
+    resid = np.take_along_axis(E, np.minimum(mode, 4)[None], axis=0)[0]
+    return mode, resid
+
+
+def _robust_var(key: np.ndarray, val: np.ndarray, n_keys: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per key: count and a robust variance ((IQR / 1.349)^2) of its values."""
+    cnt, q = _group_quantiles(key, val, n_keys, 4)           # levels 1/8, 3/8, 5/8, 7/8
+    # the 1/8..7/8 spread of a normal is 2 * 1.150 sigma
+    return cnt, ((q[:, 3] - q[:, 0]) / 2.300) ** 2
+
+
+def fit_sensing(ls: replay.LogSet, rows: np.ndarray, base_fx: np.ndarray, tables: dict,
+                pose_sigma: tuple[float, float] = (0.0, 0.0), seed: int = 0) -> tuple[np.ndarray, dict]:
+    """The sensing tables from the logged readings at ``rows`` against the base simulator.
+
+    ``pose_sigma`` (m, rad): the noise of the logged poses (the diagnosis's tracker
+    estimate).  The residuals at noisy poses are wider than the sensor's, and edges make
+    pose noise look like neighbours' or absolute readings; the same assignment run on a
+    *null* (the simulator against itself at poses perturbed by that noise) measures this,
+    and is taken off each cell: its source shares are subtracted.  A cell's residual spread
+    is kept only as far as it is white noise of the sensor (half the variance of the
+    step-to-step changes, less the pose noise's): the quantiles are shrunk about the
+    median by sqrt(white / var).
+    """
+    maxr = tables["max_reading_m"]
+    S = replay.predict_sonar(ls, base_fx, rows)
+    Lg = ls.sonar[rows]
+    ns, nr, ni, nn = _dims(tables)
+    fx = _fx_with(base_fx, tables)
+    rays = kernel.ray_table(ls.bearings, ls.rp, base_fx)
+    cells = np.empty(S.shape, dtype=np.int64)
+    _cells(ls.world.arrays, np.ascontiguousarray(ls.poses[rows]), np.ascontiguousarray(S), rays,
+           ls.rp[kernel.RP_RADIUS], ls.rp[kernel.RP_MAX_TR], fx, cells)
+    mode, resid = _sources(Lg, S, maxr)
+    # step-to-step changes of the residual: white noise (the sensor's, the pose's) shows in
+    # them, a residual that follows the geometry (a cone sampled differently) does not
+    same = np.zeros(len(rows), dtype=bool)
+    same[1:] = (ls.log_of[rows][1:] == ls.log_of[rows][:-1]) & (rows[1:] == rows[:-1] + 1)
+    both = same[:, None] & (mode == 0) & np.roll(mode == 0, 1, axis=0)
+    dres = resid - np.roll(resid, 1, axis=0)
+    null = pose_sigma[0] > 0.0 or pose_sigma[1] > 0.0
+    if null:
+        rng = np.random.default_rng([seed, 0x1EA2])
+        P = ls.poses[rows] + rng.normal(size=(len(rows), 3)) * np.array([pose_sigma[0], pose_sigma[0], pose_sigma[1]])
+        Sn = replay.predict_sonar_at(ls, base_fx, rows, P)
+        mode_n, resid_n = _sources(S, Sn, maxr)
+    # back off from (sonar, range, incidence, neighbours) to (sonar, range, neighbours), (sonar, range), (sonar)
+    c = cells.ravel()
+    i_of = c // (nr * ni * nn)
+    r_of = (c // (ni * nn)) % nr
+    n_of = c % nn
+    levels = [c, (i_of * nr + r_of) * nn + n_of, i_of * nr + r_of, i_of]
+    sizes = [ns * nr * ni * nn, ns * nr * nn, ns * nr, ns]
+    full = np.arange(sizes[0])
+    fi, fr, fn = full // (nr * ni * nn), (full // (ni * nn)) % nr, full % nn
+    full_keys = [full, (fi * nr + fr) * nn + fn, fi * nr + fr, fi]
+    m_flat, res_flat, L_flat = mode.ravel(), resid.ravel(), Lg.ravel()
+    nq = tables["n_quantiles"]
+    stride = L.N_MODES + 2 * nq
+    out = np.zeros((sizes[0], stride))
+    chosen = np.full(sizes[0], -1)
+    shrink_all = np.ones(sizes[0])
+    for lev in range(4):
+        key = levels[lev]
+        cnt = np.bincount(key, minlength=sizes[lev])
+        pm = np.bincount(key * L.N_MODES + m_flat, minlength=sizes[lev] * L.N_MODES).reshape(sizes[lev], L.N_MODES)
+        probs_lev = pm / np.maximum(cnt, 1)[:, None]
+        small = m_flat < L.MODE_ABS
+        _, qr = _group_quantiles(key[small], res_flat[small], sizes[lev], nq)
+        vn = np.zeros(sizes[lev])
+        if null:
+            mn = mode_n.ravel()
+            pn = np.bincount(key * L.N_MODES + mn, minlength=sizes[lev] * L.N_MODES).reshape(sizes[lev], L.N_MODES)
+            pn = pn / np.maximum(cnt, 1)[:, None]
+            other = np.maximum(probs_lev[:, 1:] - pn[:, 1:], 0.0)
+            probs_lev = np.concatenate([1.0 - other.sum(axis=1, keepdims=True), other], axis=1)
+            sm_n = mn < L.MODE_ABS
+            _, vn = _robust_var(key[sm_n], resid_n.ravel()[sm_n], sizes[lev])
+        # the sensor's own white noise: half the variance of the step-to-step changes, less
+        # the pose noise's share; the rest of the cell's spread follows the geometry, and is
+        # kept as the cell's median offset only (a random draw would flip decisions that the
+        # real sensor takes the same way every time)
+        bf = both.ravel()
+        nd, vd = _robust_var(key[bf], dres.ravel()[bf], sizes[lev])
+        _, vo = _robust_var(key[small], res_flat[small], sizes[lev])
+        white = np.where(nd >= 10, np.maximum(0.5 * vd - vn, 0.0), 0.0)
+        shrink = np.sqrt(np.clip(white / np.maximum(vo, 1e-12), 0.0, 1.0))
+        shrink[vo <= 1e-12] = 0.0
+        med = 0.5 * (qr[:, nq // 2 - 1] + qr[:, nq // 2])
+        qr = med[:, None] + shrink[:, None] * (qr - med[:, None])
+        big = ~small
+        na, qa = _group_quantiles(key[big], L_flat[big], sizes[lev], nq)
+        qa[na == 0] = maxr
+        take = (chosen < 0) & ((cnt[full_keys[lev]] >= MIN_CELL) | (lev == 3))
+        g = full_keys[lev][take]
+        probs = probs_lev[g].copy()
+        probs[cnt[g] == 0] = 0.0
+        probs[cnt[g] == 0, 0] = 1.0            # a sonar never seen: its own reading
+        out[take, :L.N_MODES] = probs
+        out[take, L.N_MODES:L.N_MODES + nq] = qr[g]
+        out[take, L.N_MODES + nq:] = qa[g]
+        shrink_all[take] = shrink[g]
+        chosen[take] = lev
+    names = ("self", "sonar-1", "sonar+1", "sonar-2", "sonar+2", "absolute")
+    info = {"samples": int(len(c)), "source_share": {name: float((m_flat == q).mean()) for q, name in enumerate(names)},
+            "cells": int(sizes[0]), "cells_by_level": {name: int((chosen == q).sum()) for q, name in
+                                                        enumerate(("sonar,range,incidence,neighbours",
+                                                                   "sonar,range,neighbours", "sonar,range",
+                                                                   "sonar"))},
+            "pose_sigma": [float(pose_sigma[0]), float(pose_sigma[1])],
+            "null_source_share": None if not null else
+            {name: float((mode_n.ravel() == q).mean()) for q, name in enumerate(names)},
+            "median_residual_spread_kept": float(np.median(shrink_all))}
+    return out.ravel(), info
+
+
+def fit_motion(ls: replay.LogSet, rows_mask: np.ndarray, base_fx: np.ndarray, tables: dict) -> tuple[np.ndarray, dict]:
+    """The mean residual motion per period and command history from the training rows.
+
+    A cell with too few training periods backs off to (this and the previous command),
+    then (this command), then every period: a command history the training runs did not
+    drive still gets the residual the others share (a speed scale applies to all)."""
+    r1 = replay.motion_residual(ls, base_fx, horizon=1)
+    fx = _fx_with(base_fx, tables)
+    cells = np.empty(len(ls.steps), dtype=np.int64)
+    _motion_cells(np.ascontiguousarray(ls.cmd[:, 0]), ls.starts, fx, cells)
+    nc = len(tables["in_force_edges"]) + 1
+    n_cells = L.N_CMD * L.N_CMD * nc
+    out = np.zeros((n_cells, 3))
+    ok = rows_mask & np.all(np.isfinite(r1), axis=1)
+    full = np.arange(n_cells)
+    # keys of each level for the rows and for the cells: (cmd, prev, in force), (cmd, prev), (cmd), ()
+    row_keys = [cells, cells // nc, cells // (nc * L.N_CMD), np.zeros_like(cells)]
+    cell_keys = [full, full // nc, full // (nc * L.N_CMD), np.zeros_like(full)]
+    level = np.full(n_cells, -1)
+    kept = 0
+    for lev in range(4):
+        for q in np.unique(cell_keys[lev][level < 0]):
+            sel = ok & (row_keys[lev] == q)
+            if sel.sum() < MIN_MOTION_CELL:
+                continue
+            mine = (cell_keys[lev] == q) & (level < 0)
+            level[mine] = lev
+            for comp in range(3):
+                v = r1[sel, comp]
+                lo, hi = np.quantile(v, [0.05, 0.95])
+                v = v[(v >= lo) & (v <= hi)]
+                mu, se = float(v.mean()), float(v.std(ddof=1) / math.sqrt(len(v)))
+                if abs(mu) > MOTION_Z * se:
+                    out[mine, comp] = mu
+                    kept += int(mine.sum())
+    return out.ravel(), {"cells": n_cells, "values_kept": kept,
+                         "cells_by_level": {name: int((level == q).sum()) for q, name in
+                                            enumerate(("command,previous,in force", "command,previous", "command",
+                                                       "all"))}}
+
+
+def fit(ls: replay.LogSet, train: Sequence[int], base_effects: Sequence[fx_mod.Effect] = (),
+        parts: Sequence[str] = ("sensing", "motion"), pose_sigma: tuple[float, float] = (0.0, 0.0),
+        seed: int = 0) -> tuple[dict, dict]:
+    """The learned tables from the training logs ``train``: ``(tables, info)``;
+    ``pose_sigma`` is the logged poses' noise (see :func:`fit_sensing`)."""
+    base_fx = fx_mod.pack(tuple(base_effects))
+    tables = _header_tables(len(ls.bearings), ls.robot.sonar_limit_m)
+    rows = ls.rows(list(train))
+    info = {"train_logs": [ls.names[j] for j in train], "base": fx_mod.format_spec(base_effects),
+            "parts": list(parts)}
+    if "sensing" in parts:
+        tables["sensing"], info["sensing"] = fit_sensing(ls, rows, base_fx, tables, pose_sigma, seed)
+    if "motion" in parts:
+        mask = np.zeros(len(ls.steps), dtype=bool)
+        mask[rows] = True
+        tables["motion"], info["motion"] = fit_motion(ls, mask, base_fx, tables)
+    return tables, info
+
+
+def write(path: str | Path, tables: dict, info: dict, ls: replay.LogSet) -> Path:
+    meta = {**info, "environment": {"name": ls.world.name, "sha256": ls.world.sha256}}
+    return L.save(path, tables, meta)
+
+
+# --- judging it -----------------------------------------------------------------
+def r2(y: np.ndarray, pred: np.ndarray) -> float | None:
+    y, pred = np.asarray(y, float).ravel(), np.asarray(pred, float).ravel()
+    ok = np.isfinite(y) & np.isfinite(pred)
+    y, pred = y[ok], pred[ok]
+    if len(y) < 3:
+        return None
+    sst = float(((y - y.mean()) ** 2).sum())
+    return None if sst <= 0 else float(1.0 - ((y - pred) ** 2).sum() / sst)
+
+
+def motion_residual(ls: replay.LogSet, fx: np.ndarray, horizon: int = replay.HORIZON) -> np.ndarray:
+    """:func:`replay.motion_residual` with the learned motion piece when ``fx`` carries it."""
+    if not L.motion_on(fx):
+        return replay.motion_residual(ls, fx, horizon=horizon)
+    wv = replay.predict_velocities(ls, fx)
+    cells = np.empty(len(ls.steps), dtype=np.int64)
+    _motion_cells(np.ascontiguousarray(ls.cmd[:, 0]), ls.starts, fx, cells)
+    out = np.empty((len(ls.steps), 3))
+    _windows_learned(ls.poses, wv, cells, ls.starts, ls.robot.control_period_s, horizon, fx, out)
+    return out
+
+
+def logged_displacement(ls: replay.LogSet, horizon: int = replay.HORIZON) -> np.ndarray:
+    """Logged pose k+H minus pose k in the robot frame of pose k (NaN where no window starts)."""
+    out = np.full((len(ls.steps), 3), np.nan)
+    for j in range(ls.n_logs):
+        a, b = int(ls.starts[j]), int(ls.starts[j + 1])
+        k = np.arange(a, b - horizon, horizon)
+        if not len(k):
+            continue
+        d = ls.poses[k + horizon] - ls.poses[k]
+        c, s = np.cos(ls.poses[k, 2]), np.sin(ls.poses[k, 2])
+        out[k, 0] = c * d[:, 0] + s * d[:, 1]
+        out[k, 1] = -s * d[:, 0] + c * d[:, 1]
+        out[k, 2] = np.arctan2(np.sin(d[:, 2]), np.cos(d[:, 2]))
+    return out
+
+
+def expected_readings(ls: replay.LogSet, fx: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """The point prediction of the readings at ``rows``: the learned model's expectation when
+    ``fx`` carries learned sensing, else the simulated reading (noise off)."""
+    base = fx[:fx_mod.N_PARAMS].copy()
+    S = replay.predict_sonar(ls, base, rows)
+    if not L.sensing_on(fx):
+        return S
+    rays = kernel.ray_table(ls.bearings, ls.rp, base)
+    out = np.empty_like(S)
+    _expected(ls.world.arrays, np.ascontiguousarray(ls.poses[rows]), np.ascontiguousarray(S), rays,
+              ls.rp[kernel.RP_RADIUS], ls.rp[kernel.RP_MAX_TR], fx, out)
+    return out
+
+
+def prediction_quality(ls: replay.LogSet, held: Sequence[int], fx: np.ndarray, rows: np.ndarray | None = None) -> dict:
+    """Held-out R^2 in seed 000's terms: the displacement over one window (1 s) in the world
+    frame (x, y, as seed 000's tracked markers), along and across the robot's heading, and
+    of the heading; and of the readings (the point prediction: :func:`expected_readings`)."""
+    mask = np.isin(ls.log_of, list(held))
+    d = logged_displacement(ls)
+    res = motion_residual(ls, fx)
+    pred = d - res
+    out = {}
+    ok = mask & np.all(np.isfinite(d), axis=1) & np.all(np.isfinite(res), axis=1)
+    for c, name in enumerate(("x_along", "y_lateral", "heading")):
+        out[f"r2_next_pose_{name}"] = r2(d[ok, c], pred[ok, c])
+    # the same windows in the world (tracker) frame, as seed 000 plots its markers' displacement
+    c_, s_ = np.cos(ls.poses[ok, 2]), np.sin(ls.poses[ok, 2])
+    wd = np.stack([c_ * d[ok, 0] - s_ * d[ok, 1], s_ * d[ok, 0] + c_ * d[ok, 1]], 1)
+    wr = np.stack([c_ * res[ok, 0] - s_ * res[ok, 1], s_ * res[ok, 0] + c_ * res[ok, 1]], 1)
+    out["r2_next_world_dx"] = r2(wd[:, 0], wd[:, 0] - wr[:, 0])
+    out["r2_next_world_dy"] = r2(wd[:, 1], wd[:, 1] - wr[:, 1])
+    hrows = ls.rows(list(held)) if rows is None else rows[np.isin(ls.log_of[rows], list(held))]
+    out["r2_readings"] = r2(ls.sonar[hrows], expected_readings(ls, fx, hrows))
+    out["window_s"] = replay.HORIZON * ls.robot.control_period_s
+    return out
+
+
+def levels(ls: replay.LogSet, held: Sequence[int], effects: Sequence[fx_mod.Effect], rows: np.ndarray,
+           fitness: str = "sqrt", seed: int = 0) -> dict:
+    """:func:`closure.closure` with the motion levels recomputed through the learned motion
+    piece (the closure's replay predicts motion without it)."""
+    doc, _ = closure.closure(ls, held, effects, rows, fitness=fitness, seed=seed)
+    fx1 = fx_mod.pack(tuple(effects))
+    if L.on(fx1):
+        # a stochastic model's point prediction of a run is its mean over draws, not one draw
+        bs = [replay.behaviour(ls, fx1, held, seed=seed + q, fitness=fitness) for q in range(BEHAVIOUR_SEEDS)]
+        surv = np.mean([b.sim_survival_s for b in bs], axis=0)
+        raw = np.mean([b.sim_raw for b in bs], axis=0)
+        path = np.mean([b.path_distance_m for b in bs], axis=0)
+        b0 = bs[0]
+        after = {"survival_gap_s": float(np.abs(surv - b0.log_survival_s).mean()),
+                 "fitness_gap": float(np.abs(raw - b0.log_raw).mean()), "path_distance_m": float(path.mean())}
+        for k, v in after.items():
+            lv = doc["levels"][k]
+            lv["after"] = v
+            lv["reduction"] = closure._reduction(lv["before"], v)
+        doc["levels"]["rank_correlation"]["after"] = closure.spearman(surv, b0.log_survival_s)
+        doc["behaviour"]["after_mean_over_draws"] = {"draws": BEHAVIOUR_SEEDS, "sim_survival_s": surv.tolist(),
+                                                     "log_survival_s": b0.log_survival_s.tolist()}
+    if L.motion_on(fx1):
+        mask = np.isin(ls.log_of, list(held))
+        r1 = motion_residual(ls, fx1)
+        for c, name in enumerate(("along_m", "lateral_m", "heading_rad")):
+            lv = doc["levels"][f"motion_rms_{name}"]
+            x = r1[mask, c]
+            x = x[np.isfinite(x)]
+            lv["after"] = float(np.sqrt((x ** 2).mean())) if len(x) else 0.0
+            lv["reduction"] = closure._reduction(lv["before"], lv["after"])
+    return doc
+
+
+LEARNABLE = ("sensing", "motion")
+
+
+def fallback(ls: replay.LogSet, parts: Sequence, train: Sequence[int], held: Sequence[int], rows: np.ndarray,
+             library_effects: Sequence[fx_mod.Effect], library_closure: dict, out: str | Path | None = None,
+             fitness: str = "sqrt", seed: int = 0, pose_sigma: tuple[float, float] = (0.0, 0.0)) -> dict:
+    """What ``gprobot diagnose`` adds when a part stays *unexplained*: the learned effect.
+
+    ``parts`` are the diagnosis's :class:`fit.PartGap`; only the unexplained learnable
+    parts are learned, the base is every identified (or ambiguous) library explanation,
+    so an identified library effect still wins.  Writes the file to ``out`` (None: a
+    temporary file, not kept) and returns the JSON section.
+    """
+    unexplained = [p.part for p in parts if p.has_gap and p.status == "unexplained" and p.part in LEARNABLE]
+    if not unexplained:
+        return {"used": False, "why": "no part is unexplained: the library's explanation (or the nominal "
+                                      "simulator) is used", "file": None}
+    base = tuple(e for p in parts if p.has_gap and p.status in ("identified", "ambiguous")
+                 and p.explanation is not None for e in p.explanation.effects)
+    tables, info = fit(ls, train, base, parts=unexplained, pose_sigma=pose_sigma, seed=seed)
+    keep = out is not None
+    tmpdir = None
+    if not keep:
+        tmpdir = tempfile.TemporaryDirectory(prefix="gprobot-learned-")
+        out = Path(tmpdir.name) / "learned.npz"
+    try:
+        path = write(out, tables, info, ls)
+        eff = L.Learned(file=str(path))
+        used = base + (eff,)
+        lv = levels(ls, held, used, rows, fitness=fitness, seed=seed)
+        lib_fx = fx_mod.pack(tuple(library_effects))
+        doc = {"used": True, "why": f"the library leaves the {' and '.join(unexplained)} part(s) unexplained",
+               "parts_learned": unexplained, "base": fx_mod.format_spec(base),
+               "file": str(path) if keep else None,
+               "spec": fx_mod.format_spec(used) if keep else None,
+               "fit": info,
+               "closure_heldout": lv["levels"], "behaviour_heldout": lv["behaviour"],
+               "library_closure_heldout": library_closure["levels"],
+               "prediction_heldout": {"nominal": prediction_quality(ls, held, fx_mod.pack(()), rows),
+                                      "library": prediction_quality(ls, held, lib_fx, rows),
+                                      "learned": prediction_quality(ls, held, fx_mod.pack(used), rows)}}
+        if not keep:
+            doc["note"] = "the learned file was not kept: give --learned-out FILE or --report DIR"
+        return doc
+    finally:
+        if tmpdir is not None:
+            L._TAIL_CACHE.clear()
+            tmpdir.cleanup()
+
+
+def summary_lines(doc: dict) -> list[str]:
+    """The report's lines on which model was used and, for the learned one, how far it closes."""
+    lrn = doc.get("learned")
+    if not lrn:
+        return []
+    if not lrn.get("used"):
+        return [f"  model used: library ({lrn.get('why')})"]
+    out = [f"  model used: learned ({lrn['why']}; base {lrn['base']})",
+           f"  learned effect: {lrn['spec'] or lrn.get('note')}"]
+    lv, lib = lrn["closure_heldout"], lrn["library_closure_heldout"]
+    for k in ("survival_gap_s", "fitness_gap", "path_distance_m", "sonar_mean_abs_m"):
+        if k in lv:
+            red, red_l = lv[k]["reduction"], (lib.get(k) or {}).get("reduction")
+            out.append(f"  held-out {k} with learned: {lv[k]['before']:.4g} -> {lv[k]['after']:.4g}"
+                       + ("" if red is None else f" ({100 * red:+.0f} %")
+                       + ("" if red_l is None else f"; best library fit {100 * red_l:+.0f} %")
+                       + ("" if red is None else ")"))
+    p = lrn["prediction_heldout"]
+    out.append("  held-out R^2 (nominal / library / learned): readings "
+               + " / ".join("-" if p[w]["r2_readings"] is None else f"{p[w]['r2_readings']:.3f}"
+                            for w in ("nominal", "library", "learned")))
+    return out
