@@ -124,9 +124,14 @@ def sample_task(task: dict) -> dict:
     """One seed as a :mod:`gprobot.runner` task: its inputs -> :meth:`SampleResult.summary`.
 
     task keys: n, seed, env, cases, fitness, min_depth, max_depth, effects, time_limit_s
-    (None: the default).  The result depends on these only (the seed is one of them).
+    (None: the default), sim (a :data:`gprobot.config.SIM_PRESETS` name; absent: default).  The
+    result depends on these only (the seed is one of them).
     """
-    robot = RobotConfig() if task.get("time_limit_s") is None else RobotConfig(time_limit_s=task["time_limit_s"])
+    from dataclasses import replace
+    from .config import sim_preset
+    preset = sim_preset(task.get("sim", "default"))
+    robot = preset.robot if task.get("time_limit_s") is None else replace(preset.robot, time_limit_s=task["time_limit_s"])
     res = sample(int(task["n"]), int(task["seed"]), task["env"], int(task["cases"]), task["fitness"],
-                 int(task["min_depth"]), int(task["max_depth"]), robot=robot, effects=task["effects"])
+                 int(task["min_depth"]), int(task["max_depth"]), robot=robot, effects=task["effects"],
+                 sonar=preset.sonar)
     return res.summary()
