@@ -162,6 +162,10 @@ class SimPreset:
 SIM_PRESETS: dict[str, SimPreset] = {
     "default": SimPreset("default", "the conventions: 5 rays over +-15 deg per sonar, readings from the "
                                     "robot's centre, envs/corridor.json"),
+    # the calibration's pick (docs/calibration.md): the configuration nearest the paper's counts
+    "paper": SimPreset("paper", "calibrated on the paper's counts: one ray per sonar (its axis), readings from the "
+                                "robot's centre, start poses along the side walls (envs/corridor_walls.json)",
+                       sonar=SonarConfig(rays=1), env="corridor_walls"),
 }
 
 #: the preset the commands use when none is given

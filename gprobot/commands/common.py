@@ -6,7 +6,7 @@ import json
 import sys
 from pathlib import Path
 
-from ..config import DEFAULT_ENV, FITNESS_FUNCTIONS, GPConfig
+from ..config import DEFAULT_ENV, DEFAULT_SIM, FITNESS_FUNCTIONS, SIM_PRESETS, GPConfig
 from ..errors import UsageError
 
 JSON_SCHEMA = 1
@@ -72,9 +72,36 @@ def print_json(doc: dict) -> None:
     sys.stdout.write("\n")
 
 
+def add_sim_preset_option(p: argparse.ArgumentParser) -> None:
+    """``--sim NAME``: a named simulator setting (rays, beam, sonar origin, environment)."""
+    p.add_argument("--sim", default=DEFAULT_SIM, metavar="NAME",
+                   help=f"simulator preset: {', '.join(SIM_PRESETS)} (default: {DEFAULT_SIM}). 'default' is the "
+                        "conventions (5 rays over +-15 deg, readings from the robot's centre, the corridor); "
+                        "'paper' is the reading of the paper's unknowns calibrated on its counts (docs/calibration.md)")
+
+
+def sim_preset_or_fail(name: str):
+    """The :class:`gprobot.config.SimPreset` called ``name``; UsageError (exit 2) naming the known ones."""
+    from ..config import sim_preset
+    try:
+        return sim_preset(name)
+    except ValueError as exc:
+        raise UsageError(f"--sim: {exc}") from None
+
+
+def resolve_sim(args: argparse.Namespace):
+    """The preset of ``args.sim``; fills ``args.env`` with the preset's environment when none was given."""
+    preset = sim_preset_or_fail(getattr(args, "sim", DEFAULT_SIM))
+    if getattr(args, "env", None) is None:
+        args.env = preset.env
+    return preset
+
+
 def add_sim_options(p: argparse.ArgumentParser, cases_default: int = GPConfig.fitness_cases) -> None:
-    p.add_argument("--env", default=DEFAULT_ENV, metavar="ENV",
-                   help=f"environment id (corridor, large) or path of an environment file (default: {DEFAULT_ENV})")
+    add_sim_preset_option(p)
+    p.add_argument("--env", default=None, metavar="ENV",
+                   help="environment id (corridor, large, ...: envs/) or path of an environment file "
+                        f"(default: the --sim preset's, {DEFAULT_ENV} for --sim {DEFAULT_SIM})")
     p.add_argument("--fitness-cases", type=positive_int, default=cases_default, metavar="N",
                    help=f"number of fitness cases: the first N start poses of the environment (default: {cases_default})")
     p.add_argument("--fitness", choices=FITNESS_FUNCTIONS, default=GPConfig.fitness,

@@ -17,7 +17,8 @@ from . import common
 
 
 def register(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--env", default="corridor", help="environment id or file (default corridor)")
+    common.add_sim_preset_option(p)
+    p.add_argument("--env", default=None, help="environment id or file (default: the --sim preset's, corridor)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--pty", action="store_true", help="serve on a pseudo-terminal (the default)")
     g.add_argument("--tcp", type=int, metavar="PORT", help="serve on TCP 127.0.0.1:PORT (0 = any free port)")
@@ -69,12 +70,14 @@ def run(args: argparse.Namespace) -> int:
                          "or --port emulate://ENV (and 'gprobot evolve --robot emulate://ENV')")
     unit = parse_clock_unit(args.clock_unit)
     faults = [parse_fault(s) for s in args.fault]
+    preset = common.resolve_sim(args)
     world = common.load_world_or_fail(args.env)
     if not args.time_scale > 0:
         raise UsageError(f"--time-scale must be > 0, got {args.time_scale!r}")
     effects = None if args.effects in (None, "", "none") else args.effects
     try:
-        emu = Emulator(world, start_pose=parse_pose(args.start_pose), effects=effects or (), seed=args.seed,
+        emu = Emulator(world, robot=preset.robot, sonar_cfg=preset.sonar, start_pose=parse_pose(args.start_pose),
+                       effects=effects or (), seed=args.seed,
                        time_scale=args.time_scale, transport="tcp" if args.tcp is not None else "pty",
                        tcp_port=args.tcp or 0, faults=faults, clock_unit_s=unit, clock_speed=args.clock_speed)
     except ValueError as exc:

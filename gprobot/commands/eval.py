@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from ..config import DEFAULT_ENV, GPConfig
+from ..config import DEFAULT_ENV, DEFAULT_SIM, GPConfig
 from . import common
 
 SHOWN_PROGRAM_CHARS = 200      # a longer program is cut in the text summary (--json has it whole)
@@ -21,8 +21,8 @@ def register(p: argparse.ArgumentParser) -> None:
 
 
 def evaluate(program_text: str, env: str = DEFAULT_ENV, cases: int = GPConfig.fitness_cases,
-             fitness: str = GPConfig.fitness, effects: str = "none", seed: int = 0):
-    """Evaluate one program; returns (document, simulator, trajectories)."""
+             fitness: str = GPConfig.fitness, effects: str = "none", seed: int = 0, sim: str = DEFAULT_SIM):
+    """Evaluate one program under the simulator preset ``sim``; returns (document, simulator, trajectories)."""
     from ..errors import UsageError
     from ..fitness import adjusted, unbalanced_turning
     from ..outcome import TIME_LIMIT
@@ -30,9 +30,11 @@ def evaluate(program_text: str, env: str = DEFAULT_ENV, cases: int = GPConfig.fi
     from ..sim.simulator import Simulator
 
     prog = common.parse_program(program_text)
+    preset = common.sim_preset_or_fail(sim)
     world = common.load_world_or_fail(env)
     try:
-        sim = Simulator(world, cases=cases, effects=effects, fitness=fitness, seed=seed)
+        sim = Simulator(world, cases=cases, robot=preset.robot, sonar=preset.sonar, effects=effects,
+                        fitness=fitness, seed=seed)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     trs = sim.trajectories(prog)
@@ -47,15 +49,16 @@ def evaluate(program_text: str, env: str = DEFAULT_ENV, cases: int = GPConfig.fi
                          "end_pose": [float(v) for v in tr.pose[-1]]})
     raw = sum(c["raw"] for c in per_case) / len(per_case)
     doc = {"program": prog.sexpr, "size": prog.size, "depth": prog.depth,
-           "environment": world.name, "fitness_function": fitness, "effects": format_spec(sim.effects),
+           "simulator": preset.name, "environment": world.name, "fitness_function": fitness, "effects": format_spec(sim.effects),
            "time_limit_s": T, "raw_fitness": raw, "adjusted_fitness": float(adjusted(raw)),
            "successful": all(c["survived"] for c in per_case), "cases": per_case}
     return doc, sim, trs
 
 
 def run(args: argparse.Namespace) -> int:
+    preset = common.resolve_sim(args)
     doc, sim, trs = evaluate(common.read_program(args.program), args.env, args.fitness_cases,
-                             args.fitness, args.effects, args.seed)
+                             args.fitness, args.effects, args.seed, preset.name)
     if args.plot:
         from .. import plot
         labels = [f"case {c['case']}: {c['survival_s']:.1f} s, {c['reason']}" for c in doc["cases"]]
@@ -68,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"program   {common.shorten(doc['program'], SHOWN_PROGRAM_CHARS)}")
     print(f"          size {doc['size']}, depth {doc['depth']}")
     print(f"setting   {doc['environment']}, {len(doc['cases'])} fitness case(s), fitness {doc['fitness_function']}, "
-          f"effects {doc['effects']}")
+          f"effects {doc['effects']}" + ("" if preset.name == DEFAULT_SIM else f", simulator {preset.name}"))
     print(f"fitness   raw {doc['raw_fitness']:.6f}   adjusted {doc['adjusted_fitness']:.6f}   "
           f"successful: {'yes' if doc['successful'] else 'no'}")
     print("case  survival_s    R_s     raw      reason")

@@ -51,7 +51,7 @@ def register(p: argparse.ArgumentParser) -> None:
                    help="simulate every period (no behavioural memo; same results, slower: for benchmarks)")
 
 
-_SETTING_FLAGS = ("env", "fitness_cases", "fitness", "effects", "population", "generations", "elitism",
+_SETTING_FLAGS = ("sim", "env", "fitness_cases", "fitness", "effects", "population", "generations", "elitism",
                   "seed", "out", "robot", "robot_time_limit", "robot_time_scale", "robust", "robust_rule")
 
 
@@ -87,11 +87,17 @@ def _settings_from(args) -> tuple:
         v = getattr(args, name)
         if v is not None and not v > 0:
             raise UsageError(f"--{name.replace('_', '-')} must be positive, got {v}")
-    settings = {"env": args.env, "effects": format_spec(parse_spec(args.effects)), "robot": args.robot,
+    preset = common.resolve_sim(args)
+    if args.robot and preset.name != "default":
+        raise UsageError("--sim chooses the simulator's setting; it cannot go with --robot")
+    settings = {"sim": preset.name, "env": args.env, "effects": format_spec(parse_spec(args.effects)), "robot": args.robot,
                 "robot_time_limit_s": args.robot_time_limit, "robot_time_scale": args.robot_time_scale}
     seed = DEFAULT_SEED if args.seed is None else args.seed
     if args.robust is not None and args.robot:
         raise UsageError("--robust evaluates in the simulator; it cannot go with --robot")
+    if args.robust is not None and preset.name != "default":
+        raise UsageError("--robust runs its configurations around the default simulator; it cannot go with "
+                         f"--sim {preset.name} yet")
     from .. import robust
     settings.update(robust.cli_settings(args.robust, args.robust_rule, seed))
     return settings, cfg, seed
@@ -113,12 +119,13 @@ def _fitness_for(settings: dict, cfg, seed: int, threads, out_dir: Path, memo: b
         return make_robot_fitness(settings["robot"], out_dir, cfg.fitness_cases, settings["env"],
                                   fitness=cfg.fitness, **extra)
     world = common.load_world_or_fail(settings["env"])
+    preset = common.sim_preset_or_fail(settings.get("sim", "default"))   # runs from before --sim: default
     if settings.get("robust"):
         from .. import robust
         return robust.fitness_from_settings(settings, world, cfg, seed, threads, memo=memo)
     try:
-        return Simulator(world, cases=cfg.fitness_cases, effects=settings["effects"], fitness=cfg.fitness,
-                         seed=seed, threads=threads, memo=memo)
+        return Simulator(world, cases=cfg.fitness_cases, robot=preset.robot, sonar=preset.sonar,
+                         effects=settings["effects"], fitness=cfg.fitness, seed=seed, threads=threads, memo=memo)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
 
@@ -176,7 +183,8 @@ def _summary(result, cfg, settings, seed, out_dir: Path, wall_s: float) -> None:
         print(f"run in {out_dir} had already finished all {result.generations} generations")
     where = f"robot {settings['robot']}" if settings.get("robot") else f"simulator, {settings['env']}"
     print(f"gprobot evolve: {where}, {cfg.fitness_cases} case(s), fitness {cfg.fitness}, "
-          f"population {cfg.population}, {result.generations} generations, seed {seed}, effects {settings.get('effects', 'none')}")
+          f"population {cfg.population}, {result.generations} generations, seed {seed}, effects {settings.get('effects', 'none')}"
+          + ("" if settings.get("sim", "default") == "default" else f", simulator {settings['sim']}"))
     from .. import robust
     if robust.summary_line(settings):
         print(robust.summary_line(settings))
@@ -186,7 +194,7 @@ def _summary(result, cfg, settings, seed, out_dir: Path, wall_s: float) -> None:
           f"adjusted {result.best_adjusted:.6f}")
     if not settings.get("robot"):
         doc, _, _ = evaluate(prog, settings["env"], cfg.fitness_cases, cfg.fitness,
-                             settings.get("effects", "none"), seed)
+                             settings.get("effects", "none"), seed, settings.get("sim", "default"))
         print(f"          size {doc['size']}, depth {doc['depth']}, successful: {'yes' if doc['successful'] else 'no'}")
         for c in doc["cases"]:
             print(f"          case {c['case']}: survived {c['survival_s']:.1f} s, R_s {c['R_s']:.3f}, {c['reason']}")

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from .common import positive_int, seed_int
+from .common import add_sim_preset_option, positive_int, seed_int
 
 
 def register(parser: argparse.ArgumentParser) -> None:
@@ -18,7 +18,8 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log", required=True, metavar="DIR", help="directory for the run logs (must be empty)")
     parser.add_argument("--truth", default=None, metavar="FILE",
                         help="sealed truth file (default: DIR.truth.json beside the directory)")
-    parser.add_argument("--env", default="corridor", help="environment id or file (default corridor)")
+    add_sim_preset_option(parser)
+    parser.add_argument("--env", default=None, help="environment id or file (default: the --sim preset's, corridor)")
     parser.add_argument("--seed", type=seed_int, default=0, help="seed of noise, start jitter and tracker noise")
     parser.add_argument("--tracker", type=float, nargs="?", const=0.005, default=None, metavar="SIGMA",
                         help="also log a tracker pose with Gaussian noise SIGMA (m and rad; default 0.005)")
@@ -46,12 +47,18 @@ def run(args) -> int:
         raise UsageError(f"--tracker sigma must be >= 0, got {args.tracker}")
     if args.time_limit is not None and not (args.time_limit > 0):
         raise UsageError(f"--time-limit must be positive, got {args.time_limit}")
-    from .common import load_world_or_fail
+    from dataclasses import replace
+    from ..config import RobotConfig
+    from .common import load_world_or_fail, resolve_sim
+    preset = resolve_sim(args)
+    if replace(preset.robot, time_limit_s=RobotConfig.time_limit_s) != RobotConfig():
+        raise UsageError(f"--sim {preset.name}: the recorder takes the preset's beam and environment but not its "
+                         "robot settings (sonar origin) yet")
     world = load_world_or_fail(args.env)
     tracker = None if args.tracker is None else (args.tracker, args.tracker)
     paths = recorder.record(programs, effects, args.runs, args.log, world, seed=args.seed,
                             tracker_sigma=tracker, time_limit_s=args.time_limit, truth_path=args.truth,
-                            truth_extra=extra, progress=True)
+                            truth_extra=extra, progress=True, sonar=preset.sonar)
     shown = "hidden (blind)" if args.blind is not None else fx.format_spec(effects)
     print(f"wrote {len(paths)} run logs to {args.log} (effects: {shown})")
     return 0

@@ -37,15 +37,18 @@ def run(args: argparse.Namespace) -> int:
     from ..sim.simulator import Simulator
     if args.min_depth > args.max_depth:
         raise UsageError(f"--min-depth {args.min_depth} exceeds --max-depth {args.max_depth}")
+    preset = common.resolve_sim(args)
     world = common.load_world_or_fail(args.env)
     try:      # bad settings fail here, in one line, before any cluster starts
-        Simulator(world, cases=args.fitness_cases, fitness=args.fitness, effects=args.effects)
+        Simulator(world, cases=args.fitness_cases, robot=preset.robot, sonar=preset.sonar, fitness=args.fitness,
+                  effects=args.effects)
         effects = format_spec(parse_spec(args.effects))
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     tasks = [{"n": args.individuals, "seed": s, "env": args.env, "cases": args.fitness_cases,
               "fitness": args.fitness, "min_depth": args.min_depth, "max_depth": args.max_depth,
-              "effects": effects, "time_limit_s": None} for s in range(args.seed, args.seed + args.seeds)]
+              "effects": effects, "time_limit_s": None, "sim": preset.name}
+             for s in range(args.seed, args.seed + args.seeds)]
     key = (lambda t: f"{world.name}_c{t['cases']}_{t['fitness']}_d{t['min_depth']}-{t['max_depth']}"
                      f"_n{t['n']}_s{t['seed']}_{runner.task_key(t)[:8]}")
     per_seed = runner.run_tasks(sample_task, tasks, cache=args.cache, key=key, desc="random individuals",
@@ -53,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
                                 workers=args.workers, threads=args.threads, progress=not args.no_progress)
     best = min(per_seed, key=lambda d: d["best"]["raw"])
     doc = {"individuals": sum(d["n"] for d in per_seed), "seeds": [d["seed"] for d in per_seed],
-           "environment": per_seed[0]["world"], "fitness_cases": args.fitness_cases,
+           "simulator": preset.name, "environment": per_seed[0]["world"], "fitness_cases": args.fitness_cases,
            "fitness_function": args.fitness, "depths": [args.min_depth, args.max_depth],
            "circling_rs": CIRCLING_RS,
            "successful": sum(d["successful"] for d in per_seed),
@@ -67,7 +70,8 @@ def run(args: argparse.Namespace) -> int:
     prog = b["program"] if len(b["program"]) <= 200 else b["program"][:197] + "..."
     print(f"sampled   {doc['individuals']} ramped half-and-half individuals (depths {args.min_depth}-{args.max_depth}), "
           f"seeds {doc['seeds'][0]}..{doc['seeds'][-1]}")
-    print(f"setting   {doc['environment']}, {args.fitness_cases} fitness case(s), fitness {args.fitness}")
+    print(f"setting   {doc['environment']}, {args.fitness_cases} fitness case(s), fitness {args.fitness}"
+          + ("" if preset.name == "default" else f", simulator {preset.name}"))
     print(f"survived  {doc['successful']} survived every case (spec success); "
           f"{doc['successful_strict']} of them with R_s <= {CIRCLING_RS} in every case (not circling)")
     print(f"best      raw {b['raw']:.6f}  adjusted {b['adjusted']:.6f}  size {b['size']}  seed {b['seed']}  "
