@@ -34,7 +34,7 @@ def test_bad_specs_are_usage_errors(bad):
 @pytest.mark.parametrize("name", sorted(effects.EFFECTS))
 def test_every_effect_has_a_part_and_a_range_that_is_enforced(name):
     cls = effects.EFFECTS[name]
-    assert cls.part in ("sensing", "actuation", "odometry")
+    assert cls.part in effects.PARTS == ("sensing", "motion", "odometry")
     fields = [f.name for f in dataclasses.fields(cls)]
     assert fields and set(cls.ranges) == set(fields)          # every parameter has a range, no stray one
     for key, (lo, hi, _unit) in cls.ranges.items():
@@ -47,6 +47,62 @@ def test_every_effect_has_a_part_and_a_range_that_is_enforced(name):
                 effects.parse_spec(f"{name}:{key}={value}")
     # the default instance is on: it moves the parameter vector away from the nominal simulator
     assert not np.array_equal(effects.pack((cls(),)), effects.NOMINAL)
+
+
+def _declared(**over):
+    """The body of a complete effect class, with some attributes replaced or (None) left out."""
+    body = {"name": "probe", "part": "sensing", "in_library": True, "ranges": {"x": (0.0, 1.0, "")},
+            "slots": {"x": 99}, "stochastic": False, "memory": (), "odometry_only": False,
+            "commands_determine": True, "grid": {"x": (0.0, 0.5, 1.0)}, "blind": {"x": [(0.1, 0.9)]},
+            "piece": "blind_ray"}
+    body.update(over)
+    ns = {k: v for k, v in body.items() if v is not None}
+    ns["__annotations__"] = {"x": float}
+    ns["x"] = 0.5
+    return dataclasses.dataclass(frozen=True)(type("Probe", (effects.Effect,), ns))
+
+
+def test_a_complete_effect_registers():
+    cls = _declared()
+    try:
+        assert effects.register(cls) is cls and effects.EFFECTS["probe"] is cls
+    finally:
+        effects.EFFECTS.pop("probe", None)
+
+
+@pytest.mark.parametrize("over, why", [
+    ({"piece": "no_such_piece"}, "no compiled kernel piece"),
+    ({"piece": None}, "does not declare piece"),
+    ({"stochastic": None, "memory": None}, "does not declare stochastic, memory"),
+    ({"grid": None}, "does not declare grid"),
+    ({"grid": {"x": (0.0, 2.0)}}, "fit grid of x empty or outside its range"),
+    ({"slots": {"x": effects.LATENCY}}, "clashes with"),
+    ({"part": "actuation"}, "is not one of sensing, motion, odometry"),
+    ({"ranges": {}}, "one range and one slot each"),
+    ({"memory": ("y",)}, "name a parameter it does not have"),
+    ({"blind": {"x": [(0.5, 3.0)]}}, "blind magnitudes of x outside its range"),
+    ({"name": "latency"}, "is empty or taken"),
+    ({"commands_determine": False}, "function of the commands"),
+])
+def test_an_effect_missing_a_piece_is_refused_at_registration(over, why):
+    with pytest.raises(TypeError, match=why):
+        effects.register(_declared(**over))
+    assert "probe" not in effects.EFFECTS
+
+
+def test_memoryless_and_stripping_follow_the_flags():
+    # what the kernel once listed by hand: noise, cross-talk, ring timing, latency,
+    # acceleration limits and battery decay keep state or draw numbers; the rest do not
+    with_memory = {"noise", "crosstalk", "ring", "latency", "accel"}
+    for name, cls in effects.EFFECTS.items():
+        fx = effects.pack((cls(),))
+        assert effects.memoryless(fx) == (name not in with_memory) == bool(kernel.memoryless(fx)), name
+        assert np.array_equal(effects.strip_stochastic(fx), effects.NOMINAL) == (name in ("noise", "crosstalk"))
+    decaying = effects.pack(effects.parse_spec("speed:scale=1,decay_per_min=0.05"))
+    assert not effects.memoryless(decaying) and not kernel.memoryless(decaying)
+    # a longer vector (an extension riding at its end) is read by slot, untouched
+    fx = np.concatenate([effects.pack(effects.parse_spec("latency:latency_s=0.3")), [7.0, 8.0]])
+    assert not kernel.memoryless(fx) and effects.strip_stochastic(fx)[-2:].tolist() == [7.0, 8.0]
 
 
 def test_crosstalk_is_the_one_effect_left_out_of_the_library():

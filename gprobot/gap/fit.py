@@ -219,16 +219,13 @@ def robust_sigma(x: np.ndarray) -> float:
 
 
 # --- candidates -----------------------------------------------------------------
-def _lin(a, b, n):
-    return tuple(np.round(np.linspace(a, b, n), 6))
-
-
 @dataclass(frozen=True)
 class Candidate:
-    """A library effect as the fitter sees it: its part, parameters and search grids."""
+    """A library effect as the fitter sees it: its part, parameters and search grids
+    (all read from the effect's class, :func:`candidate`)."""
 
     name: str
-    part: str                     # sensing | motion | odometry
+    part: str                     # one of effects.PARTS
     params: tuple                 # parameter names
     coarse: tuple                 # one tuple of grid values per parameter
     discrete: tuple = ()          # parameters that are not refined
@@ -243,25 +240,15 @@ class Candidate:
         return cls(**kw)
 
 
-CANDIDATES: dict[str, Candidate] = {c.name: c for c in (
-    Candidate("specular", "sensing", ("critical_deg", "multipath"), (_lin(5, 80, 16), (0, 1)),
-              discrete=("multipath",)),
-    Candidate("beam", "sensing", ("half_deg",), (_lin(3, 42, 14),)),
-    Candidate("noise", "sensing", ("sigma_m", "rel"),
-              ((0.0, 0.002, 0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2),
-               (0.0, 0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1))),
-    Candidate("ring", "sensing", ("period_s",), (_lin(0.1, 2.0, 20),)),
-    Candidate("blind", "sensing", ("min_m",), (_lin(0.02, 0.6, 15),)),
-    Candidate("latency", "motion", ("latency_s",), (_lin(0.0, 1.5, 16),), discrete=("latency_s",),
-              quantum=(("latency_s", 0.05),)),
-    Candidate("turn_gain", "motion", ("gain",), (_lin(0.3, 1.7, 29),)),
-    Candidate("speed", "motion", ("scale", "decay_per_min"), (_lin(0.3, 1.7, 29), (0.0, 0.02, 0.05, 0.1, 0.2))),
-    Candidate("accel", "motion", ("rot_rps2", "trans_mps2"),
-              ((0.0, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 5.0, 8.0, 12.0, 20.0),
-               (0.0, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0))),
-    Candidate("odometry", "odometry", ("distance", "heading"), (_lin(-0.2, 0.2, 21), _lin(-0.2, 0.2, 21))),
-)}
-assert set(CANDIDATES) == set(fx_mod.LIBRARY), "every library effect needs a candidate"
+def candidate(cls: type[fx_mod.Effect]) -> Candidate:
+    """The fitter's view of an effect class: its part, parameters, fit grid."""
+    params = cls.params()
+    return Candidate(cls.name, cls.part, params, tuple(cls.grid[p] for p in params), tuple(cls.discrete),
+                     tuple(cls.quantum.items()))
+
+
+CANDIDATES: dict[str, Candidate] = {n: candidate(fx_mod.EFFECTS[n]) for n in fx_mod.LIBRARY
+                                    if fx_mod.EFFECTS[n].grid is not None}
 
 #: how to tell two effects apart when the logs cannot
 SEPARATE = {
@@ -366,19 +353,16 @@ class SensingData(PartData):
         self.hints = {} if p is None else {"ring": tuple(p + np.arange(-0.03, 0.0305, 0.001))}
 
     def predict(self, fx: np.ndarray) -> np.ndarray:
-        f = fx.copy()
-        f[fx_mod.NOISE_ABS] = f[fx_mod.NOISE_REL] = f[fx_mod.CROSSTALK_P] = 0.0
+        f = fx_mod.strip_stochastic(fx)
         key = tuple(np.round(f, 9))
         if key in self._cache:
             return self._cache[key]
-        period = f[fx_mod.RING_PERIOD]
-        if period > self.ls.robot.control_period_s:
-            g = f.copy()
-            g[fx_mod.RING_PERIOD] = 0.0
+        g, timing = replay.at_pose(f)
+        if replay.timed(self.ls, timing):
             gk = tuple(np.round(g, 9))
             if gk not in self._full:
                 self._full = {gk: replay.predict_sonar(self.ls, g)}     # keep one full replay
-            S = replay.apply_ring(self.ls, self._full[gk], period)[self.rows]
+            S = replay.apply_timing(self.ls, self._full[gk], timing)[self.rows]
         else:
             S = replay.predict_sonar(self.ls, f, self.rows)
         if len(self._cache) > 64:
@@ -399,7 +383,7 @@ class SensingData(PartData):
         if name != "ring":
             return []
         f = fx_mod.pack(tuple(context))
-        f[fx_mod.RING_PERIOD] = 0.0
+        f[replay.TIMING_SLOTS] = fx_mod.NOMINAL[replay.TIMING_SLOTS]      # the form replaces the ring
         if self.schedule is None:
             return self._stale_variant(f, train)
         sc = self.schedule
@@ -470,8 +454,7 @@ class SensingData(PartData):
         if self.pert is None:
             return self.evaluate(effects)
         fx = fx_mod.pack(effects)
-        f = fx.copy()
-        f[fx_mod.NOISE_ABS] = f[fx_mod.NOISE_REL] = f[fx_mod.CROSSTALK_P] = 0.0
+        f = fx_mod.strip_stochastic(fx)
         S = self.predict(fx)
         Sp = replay.predict_sonar_at(self.ls, f, self.rows, self.pert)
         maxr = self.ls.robot.sonar_limit_m
@@ -908,7 +891,7 @@ def fit_odometry_per_run(data: "OdometryData", around: Sequence[float] = (0.0, 0
     odo = CANDIDATES["odometry"]
     vals = np.tile(np.asarray(around, dtype=float), (data.n_logs, 1))
     for q in range(2):
-        lo, hi = fx_mod.EFFECTS["odometry"].ranges[odo.params[q]][:2]
+        lo, hi = fx_mod.EFFECTS[odo.name].ranges[odo.params[q]][:2]
         grid = np.clip(around[q] + np.linspace(-half, half, n), lo, hi)
         per_log = np.empty((n, data.n_logs))
         for g, v in enumerate(grid):

@@ -36,22 +36,10 @@ from . import truth as truth_mod
 TRACKER_SIGMA = (0.005, 0.005)
 
 #: magnitudes drawn by --blind, per effect: (low, high) per parameter, or a
-#: list of such alternatives (e.g. slower or faster than nominal).  They span
-#: from barely noticeable to strong, so the validation can measure the
-#: detectability threshold.
-BLIND_MAGNITUDES: dict[str, dict] = {
-    "specular": {"critical_deg": [(10.0, 50.0)], "multipath": [(0, 1)]},
-    "beam": {"half_deg": [(5.0, 10.0), (20.0, 40.0)]},
-    "noise": {"sigma_m": [(0.003, 0.05)], "rel": [(0.0, 0.03)]},
-    "ring": {"period_s": [(0.2, 1.5)]},
-    "blind": {"min_m": [(0.15, 0.5)]},
-    "latency": {"latency_s": [(0.1, 1.0)]},
-    "turn_gain": {"gain": [(0.6, 0.95), (1.05, 1.4)]},
-    "speed": {"scale": [(0.6, 0.95), (1.05, 1.3)], "decay_per_min": [(0.0, 0.0), (0.0, 0.05)]},
-    "accel": {"rot_rps2": [(0.3, 3.0)], "trans_mps2": [(0.0, 0.0)]},
-    "odometry": {"distance": [(-0.08, -0.01), (0.01, 0.08)], "heading": [(-0.08, -0.01), (0.01, 0.08)]},
-    "crosstalk": {"p": [(0.05, 0.4)]},
-}
+#: list of such alternatives (e.g. slower or faster than nominal), declared by each
+#: effect's class (``Effect.blind``).  They span from barely noticeable to strong,
+#: so the validation can measure the detectability threshold.
+BLIND_MAGNITUDES: dict[str, dict] = {n: c.blind for n, c in fx.EFFECTS.items() if c.blind}
 BLIND_KINDS = ("null", "single", "pair", "outside")
 
 

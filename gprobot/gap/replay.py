@@ -39,7 +39,7 @@ from ..interpreter import Program
 from ..interpreter import execute as interpreter_execute  # THE interpreter
 from ..interpreter import terminal_values
 from ..sim import effects as fx_mod
-from ..sim import kernel
+from ..sim import kernel, pieces
 from ..fitness import case_raw_fitness, fitness_code
 from ..sim.raycast import cast_ray, incidence_rad
 from ..sim.simulator import robot_params
@@ -52,8 +52,9 @@ _MAX_EPS = 1e-6
 # --- compiled replay kernels ------------------------------------------------
 @numba.njit(cache=True, parallel=True)
 def sense_at_poses(world, poses, steps, rays, rp, fx, out):
-    """The sensing pipeline at every given pose (no state between rows: ring
-    timing must be off in ``fx``; apply it with :func:`ring_gather`)."""
+    """The sensing pipeline at every given pose (no state between rows: the sensing
+    effects with memory must be off in ``fx``, see :func:`at_pose`; apply them with
+    :func:`apply_timing`)."""
     n = poses.shape[0]
     m = rays.shape[0]
     for k in prange(n):
@@ -66,20 +67,16 @@ def sense_at_poses(world, poses, steps, rays, rp, fx, out):
 
 
 @numba.njit(cache=True)
-def ring_fire_index(steps, starts, period, dt, m, out):
-    """Row of the last firing of each sonar at or before each row (kernel.sense's rule).
+def ring_fire_index(steps, starts, fx, dt, m, out):
+    """Row of the last firing of each sonar at or before each row (``pieces.ring_fires``,
+    the rule ``kernel.sense`` applies).
 
     ``starts[j]`` .. ``starts[j+1]`` are the rows of log j, in step order.
     """
     for j in range(starts.shape[0] - 1):
         for k in range(starts[j], starts[j + 1]):
-            s = steps[k]
-            t = s * dt
             for i in range(m):
-                fires = True
-                if period > dt and s > 0 and k > starts[j]:
-                    phase = i * period / m
-                    fires = math.floor((t - phase) / period) != math.floor((t - dt - phase) / period)
+                fires = k == starts[j] or pieces.ring_fires(i, m, steps[k], dt, fx)
                 out[k, i] = k if fires else out[k - 1, i]
 
 
@@ -154,6 +151,38 @@ def actuate_logged(cmd, starts, rp, fx, out):
 
 
 @numba.njit(cache=True)
+def window_starts(starts, horizon, out):
+    """The rows where the H-period windows of each log start (every H-th step; windows do
+    not overlap, so their residuals are independent); sets every row of ``out`` to NaN."""
+    out[:, :] = np.nan
+    n = 0
+    for j in range(starts.shape[0] - 1):
+        n += max(starts[j + 1] - 1 - starts[j], 0) // horizon
+    ks = np.empty(n, dtype=np.int64)
+    q = 0
+    for j in range(starts.shape[0] - 1):
+        k = starts[j]
+        while k + horizon <= starts[j + 1] - 1:
+            ks[q] = k
+            q += 1
+            k += horizon
+    return ks
+
+
+@numba.njit(cache=True)
+def _frame_residual(end, k, e, p, heading_error, out):
+    """Row k of a window residual: ``end[e]`` minus the predicted pose ``p``, in the
+    robot frame of ``end[k]`` (along-track, lateral), and the heading error (wrapped)."""
+    ex = end[e, 0] - p[0]
+    ey = end[e, 1] - p[1]
+    c = math.cos(end[k, 2])
+    s = math.sin(end[k, 2])
+    out[k, 0] = c * ex + s * ey
+    out[k, 1] = -s * ex + c * ey
+    out[k, 2] = math.atan2(math.sin(heading_error), math.cos(heading_error))
+
+
+@numba.njit(cache=True)
 def motion_residuals(poses, wv, starts, dt, horizon, out):
     """Logged pose k+H minus pose k moved H periods under the predicted (w, v), in the
     robot frame of pose k: along-track (m), lateral (m), heading (rad).
@@ -164,28 +193,12 @@ def motion_residuals(poses, wv, starts, dt, horizon, out):
     pose noise, which stays the same.
     """
     p = np.empty(3)
-    for k in range(out.shape[0]):
-        out[k, 0] = np.nan
-        out[k, 1] = np.nan
-        out[k, 2] = np.nan
-    for j in range(starts.shape[0] - 1):
-        k = starts[j]
-        while k + horizon <= starts[j + 1] - 1:
-            p[0] = poses[k, 0]
-            p[1] = poses[k, 1]
-            p[2] = poses[k, 2]
-            for t in range(k, k + horizon):
-                kernel.move(p, wv[t, 0], wv[t, 1], dt)
-            e = k + horizon
-            ex = poses[e, 0] - p[0]
-            ey = poses[e, 1] - p[1]
-            c = math.cos(poses[k, 2])
-            s = math.sin(poses[k, 2])
-            out[k, 0] = c * ex + s * ey
-            out[k, 1] = -s * ex + c * ey
-            d = poses[e, 2] - p[2]
-            out[k, 2] = math.atan2(math.sin(d), math.cos(d))
-            k += horizon
+    for k in window_starts(starts, horizon, out):
+        p[:] = poses[k]
+        for t in range(k, k + horizon):
+            kernel.move(p, wv[t, 0], wv[t, 1], dt)
+        e = k + horizon
+        _frame_residual(poses, k, e, p, poses[e, 2] - p[2], out)
 
 
 @numba.njit(cache=True)
@@ -195,35 +208,19 @@ def odometry_windows(odo, trk, starts, horizon, dt, distance, heading, out):
     the arc integral of the scaled velocities); frame and windows as
     :func:`motion_residuals`."""
     p = np.empty(3)
-    for k in range(out.shape[0]):
-        out[k, 0] = np.nan
-        out[k, 1] = np.nan
-        out[k, 2] = np.nan
-    for j in range(starts.shape[0] - 1):
-        k = starts[j]
-        while k + horizon <= starts[j + 1] - 1:
-            p[0] = trk[k, 0]
-            p[1] = trk[k, 1]
-            p[2] = trk[k, 2]
-            th_sum = 0.0
-            for t in range(k, k + horizon):
-                d = odo[t + 1, 2] - odo[t, 2]
-                d = math.atan2(math.sin(d), math.cos(d))
-                chord = math.hypot(odo[t + 1, 0] - odo[t, 0], odo[t + 1, 1] - odo[t, 1])
-                arc = chord if abs(d) < 1e-9 else chord * (0.5 * d) / math.sin(0.5 * d)
-                w = d / (1.0 + heading) / dt
-                kernel.move(p, w, arc / (1.0 + distance) / dt, dt)
-                th_sum += w * dt
-            e = k + horizon
-            ex = trk[e, 0] - p[0]
-            ey = trk[e, 1] - p[1]
-            c = math.cos(trk[k, 2])
-            s = math.sin(trk[k, 2])
-            out[k, 0] = c * ex + s * ey
-            out[k, 1] = -s * ex + c * ey
-            r = trk[e, 2] - (trk[k, 2] + th_sum)
-            out[k, 2] = math.atan2(math.sin(r), math.cos(r))
-            k += horizon
+    for k in window_starts(starts, horizon, out):
+        p[:] = trk[k]
+        th_sum = 0.0
+        for t in range(k, k + horizon):
+            d = odo[t + 1, 2] - odo[t, 2]
+            d = math.atan2(math.sin(d), math.cos(d))
+            chord = math.hypot(odo[t + 1, 0] - odo[t, 0], odo[t + 1, 1] - odo[t, 1])
+            arc = chord if abs(d) < 1e-9 else chord * (0.5 * d) / math.sin(0.5 * d)
+            w = d / (1.0 + heading) / dt
+            kernel.move(p, w, arc / (1.0 + distance) / dt, dt)
+            th_sum += w * dt
+        e = k + horizon
+        _frame_residual(trk, k, e, p, trk[e, 2] - (trk[k, 2] + th_sum), out)
 
 
 @numba.njit(cache=True, parallel=True)
@@ -397,17 +394,12 @@ def predict_sonar(ls: LogSet, fx: np.ndarray, rows: np.ndarray | None = None) ->
     Ring timing needs every step: with ``rows`` given and ring timing on, the
     full replay is computed and then subset.
     """
-    f = fx.copy()
-    f[fx_mod.NOISE_ABS] = 0.0
-    f[fx_mod.NOISE_REL] = 0.0
-    f[fx_mod.CROSSTALK_P] = 0.0
-    period = f[fx_mod.RING_PERIOD]
-    f[fx_mod.RING_PERIOD] = 0.0
+    f, timing = at_pose(fx)
     rays = kernel.ray_table(ls.bearings, ls.rp, f)
-    if period > ls.robot.control_period_s:
+    if timed(ls, timing):
         base = np.empty((len(ls.steps), len(ls.bearings)))
         sense_at_poses(ls.world.arrays, ls.poses, ls.steps, rays, ls.rp, f, base)
-        out = apply_ring(ls, base, period)
+        out = apply_timing(ls, base, timing)
         return out if rows is None else out[rows]
     r = np.arange(len(ls.steps)) if rows is None else rows
     out = np.empty((len(r), len(ls.bearings)))
@@ -418,30 +410,57 @@ def predict_sonar(ls: LogSet, fx: np.ndarray, rows: np.ndarray | None = None) ->
 
 def predict_sonar_at(ls: LogSet, fx: np.ndarray, rows: np.ndarray, poses: np.ndarray) -> np.ndarray:
     """As :func:`predict_sonar` on ``rows``, but at the given poses (ring timing: full replay)."""
-    f = fx.copy()
-    f[fx_mod.NOISE_ABS] = f[fx_mod.NOISE_REL] = f[fx_mod.CROSSTALK_P] = 0.0
-    period = f[fx_mod.RING_PERIOD]
-    f[fx_mod.RING_PERIOD] = 0.0
+    f, timing = at_pose(fx)
     rays = kernel.ray_table(ls.bearings, ls.rp, f)
-    if period > ls.robot.control_period_s:
+    if timed(ls, timing):
         full = ls.poses.copy()
         full[rows] = poses
         base = np.empty((len(ls.steps), len(ls.bearings)))
         sense_at_poses(ls.world.arrays, full, ls.steps, rays, ls.rp, f, base)
-        return apply_ring(ls, base, period)[rows]
+        return apply_timing(ls, base, timing)[rows]
     out = np.empty((len(rows), len(ls.bearings)))
     sense_at_poses(ls.world.arrays, np.ascontiguousarray(poses), np.ascontiguousarray(ls.steps[rows]),
                    rays, ls.rp, f, out)
     return out
 
 
-def apply_ring(ls: LogSet, base: np.ndarray, period: float) -> np.ndarray:
-    """Readings under ring timing from a full-step replay ``base`` (exactly kernel.sense's rule)."""
+#: the sensing effects with memory: the replay senses at each pose without them, then
+#: applies them over the steps of each log (:func:`apply_timing`)
+TIMING_SLOTS = np.array(sorted(c.slots[p] for c in fx_mod.EFFECTS.values() if c.part == "sensing"
+                               for p in c.memory), dtype=np.int64)
+
+
+def at_pose(fx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(f, timing)``: ``fx`` without its stochastic effects and without its sensing
+    effects with memory (what :func:`sense_at_poses` can replay pose by pose), and a
+    vector that holds only those timing effects."""
+    f = fx_mod.strip_stochastic(fx)
+    timing = fx_mod.NOMINAL.copy()
+    timing[TIMING_SLOTS] = f[TIMING_SLOTS]
+    f[TIMING_SLOTS] = fx_mod.NOMINAL[TIMING_SLOTS]
+    return f, timing
+
+
+def timed(ls: LogSet, timing: np.ndarray) -> bool:
+    """Whether a timing vector of :func:`at_pose` changes any reading of these logs."""
+    return timing[fx_mod.RING_PERIOD] > ls.robot.control_period_s
+
+
+def apply_timing(ls: LogSet, base: np.ndarray, timing: np.ndarray) -> np.ndarray:
+    """Readings under the sensing timing effects from a full-step replay ``base``
+    (exactly kernel.sense's rules, the same compiled pieces)."""
     idx = np.empty(base.shape, dtype=np.int64)
-    ring_fire_index(ls.steps, ls.starts, float(period), ls.robot.control_period_s, base.shape[1], idx)
+    ring_fire_index(ls.steps, ls.starts, timing, ls.robot.control_period_s, base.shape[1], idx)
     out = np.empty_like(base)
     gather(base, idx, out)
     return out
+
+
+def apply_ring(ls: LogSet, base: np.ndarray, period: float) -> np.ndarray:
+    """Readings under ring timing of ``period`` from a full-step replay ``base``."""
+    timing = fx_mod.NOMINAL.copy()
+    timing[fx_mod.RING_PERIOD] = period
+    return apply_timing(ls, base, timing)
 
 
 def gather_observed(ls: LogSet, base: np.ndarray) -> np.ndarray:

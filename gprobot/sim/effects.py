@@ -14,11 +14,20 @@ different slots.  The gap diagnosis adds and removes effects in this same
 simulator, the recorder hides them in a pseudo-reality, the emulator can
 carry them.
 
-Each effect documents its physical meaning, its parameter range (what a
-B21 plausibly shows, from ``shared/research/sonar-raycast-b21-facts.md``) and
-its expected signature in run logs.  ``in_library = False`` marks effects
-that exist only to validate the diagnosis (the diagnosis must call them
-*unexplained*).
+An effect's class is the one place that defines it (:func:`register` checks
+that nothing is missing and fails at import otherwise): its parameters, their
+slots in the vector and their plausible ranges (what a B21 plausibly shows,
+from the sonar and B21 facts in ``docs/simulator.md``), its part of the loop
+(:data:`PARTS`), its flags (stochastic, memory, odometry only, determined by
+the commands), the diagnosis' fit grid, the blind validation's magnitudes, and
+the name of its compiled kernel piece in :mod:`gprobot.sim.pieces`.  What
+``memoryless`` and "without the stochastic effects" mean is derived from the
+flags (:data:`MEMORY_SLOTS`, :func:`strip_stochastic`).  ``in_library =
+False`` marks effects that exist only to validate the diagnosis (the diagnosis
+must call them *unexplained*).
+
+A new effect is one class here plus one piece in ``pieces.py`` (and the call
+of that piece in its stage of ``kernel.py``).
 """
 from __future__ import annotations
 
@@ -30,47 +39,67 @@ from typing import ClassVar, Iterable
 import numpy as np
 
 from ..errors import UsageError
-
-# --- the parameter vector --------------------------------------------------
-SPECULAR_ANGLE = 0    # critical incidence angle (rad); >= pi/2 = off
-SPECULAR_MODE = 1     # 0: no echo beyond it, 1: one mirror bounce (multipath)
-NOISE_ABS = 2         # range noise sigma (m)
-NOISE_REL = 3         # range noise sigma as a fraction of the range
-RING_PERIOD = 4       # time to fire the whole ring once (s); 0 = all at once
-BLIND_MIN = 5         # no echo closer than this to the transducer (m)
-CROSSTALK_P = 6       # probability a reading is a neighbour's echo
-LATENCY = 7           # command latency (s)
-TURN_GAIN = 8         # actual / commanded turn rate
-SPEED_SCALE = 9       # actual / commanded forward speed at t = 0
-SPEED_DECAY = 10      # fractional speed lost per minute (battery running down)
-ROT_ACCEL = 11        # rotational acceleration limit (rad/s^2); 0 = unlimited
-TRANS_ACCEL = 12      # translational acceleration limit (m/s^2); 0 = unlimited
-ODO_DIST = 13         # odometry distance scale error (fraction)
-ODO_HEAD = 14         # odometry heading scale error (fraction)
-BEAM_HALF = 15        # beam half-angle (rad); 0 = the nominal SonarConfig
-N_PARAMS = 16
-
-NOMINAL = np.zeros(N_PARAMS)
-NOMINAL[SPECULAR_ANGLE] = 10.0      # off (any value >= pi/2)
-NOMINAL[TURN_GAIN] = 1.0
-NOMINAL[SPEED_SCALE] = 1.0
-NOMINAL.setflags(write=False)
+from . import pieces
+from .slots import (  # the layout each effect declares its slots in
+    SPECULAR_ANGLE, SPECULAR_MODE, NOISE_ABS, NOISE_REL, RING_PERIOD, BLIND_MIN, CROSSTALK_P, LATENCY,
+    TURN_GAIN, SPEED_SCALE, SPEED_DECAY, ROT_ACCEL, TRANS_ACCEL, ODO_DIST, ODO_HEAD, BEAM_HALF)
 
 DEG = math.pi / 180.0
+
+#: the parts of the loop an effect belongs to (one vocabulary: effects, fit, diagnosis)
+PARTS = ("sensing", "motion", "odometry")
+
+#: what every effect class must declare in its own body (:func:`register` checks)
+REQUIRED = ("name", "part", "in_library", "ranges", "slots", "stochastic", "memory", "odometry_only",
+            "commands_determine", "grid", "blind", "piece")
+
+
+def _lin(a, b, n) -> tuple:
+    """A fit grid of n values from a to b (rounded to 1e-6)."""
+    return tuple(np.round(np.linspace(a, b, n), 6))
 
 
 @dataclass(frozen=True)
 class Effect:
-    """Base class: one unmodelled effect with its parameters."""
+    """Base class: one unmodelled effect with its parameters.
+
+    Class attributes (declared by every effect, checked by :func:`register`):
+
+    * ``name``, ``part`` (one of :data:`PARTS`), ``in_library``;
+    * ``ranges``: parameter -> (low, high, unit), the plausible range, also the fit
+      bounds; a unit ``"deg"`` is stored in its slot in radians;
+    * ``slots``: parameter -> index in the parameter vector; ``off``: parameter ->
+      the slot value of the nominal simulator (default 0.0);
+    * flags: ``stochastic`` (draws keyed random numbers: the replays strip it),
+      ``memory`` (the parameters that, when on, make a period depend on more than
+      the pose and the command in force: latency, ring timing, a decaying battery),
+      ``odometry_only`` (changes the logged odometry, never the motion),
+      ``commands_determine`` (the state after k periods is a function of the start
+      pose and the commands: what the behavioural memo needs; must be True for an
+      effect the simulator carries);
+    * ``grid``: parameter -> coarse fit values (``None``: the effect's form is read
+      from the logs, not fitted on a grid); ``discrete``: parameters not refined;
+      ``quantum``: parameter -> smallest meaningful step;
+    * ``blind``: parameter -> list of (low, high) alternatives the blind validation
+      draws from (``{}``: never drawn);
+    * ``piece``: the name of its compiled kernel piece in :mod:`gprobot.sim.pieces`.
+    """
 
     name: ClassVar[str] = ""
-    part: ClassVar[str] = ""            # "sensing" or "actuation" (or "odometry")
+    part: ClassVar[str] = ""
     in_library: ClassVar[bool] = True
-    #: parameter -> (low, high, unit): the plausible range, also the fit bounds
     ranges: ClassVar[dict] = {}
-
-    def apply(self, params: np.ndarray) -> None:  # pragma: no cover - abstract
-        raise NotImplementedError
+    slots: ClassVar[dict] = {}
+    off: ClassVar[dict] = {}
+    stochastic: ClassVar[bool] = False
+    memory: ClassVar[tuple] = ()
+    odometry_only: ClassVar[bool] = False
+    commands_determine: ClassVar[bool] = True
+    grid: ClassVar[dict | None] = None
+    discrete: ClassVar[tuple] = ()
+    quantum: ClassVar[dict] = {}
+    blind: ClassVar[dict] = {}
+    piece: ClassVar[str] = ""
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -82,6 +111,21 @@ class Effect:
                 if not (lo <= v <= hi):
                     raise ValueError(f"{self.name}: {f.name}={v!r} outside its range [{lo}, {hi}]")
 
+    @classmethod
+    def params(cls) -> tuple:
+        """Its parameter names, in field order."""
+        return tuple(f.name for f in dataclasses.fields(cls))
+
+    @classmethod
+    def slot_value(cls, param: str, value) -> float:
+        """A parameter's value as its slot holds it (degrees become radians)."""
+        return value * DEG if cls.ranges[param][2] == "deg" else float(value)
+
+    def apply(self, params: np.ndarray) -> None:
+        """Write this effect's slots of a parameter vector."""
+        for p, i in self.slots.items():
+            params[i] = self.slot_value(p, getattr(self, p))
+
     def spec(self) -> str:
         args = ",".join(f"{f.name}={getattr(self, f.name):g}" if isinstance(getattr(self, f.name), float)
                         else f"{f.name}={getattr(self, f.name)}" for f in dataclasses.fields(self))
@@ -91,6 +135,61 @@ class Effect:
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
 
+EFFECTS: dict[str, type[Effect]] = {}
+
+
+def register(cls: type[Effect]) -> type[Effect]:
+    """Add an effect class to the library, refusing one that misses a piece.
+
+    Every attribute of :data:`REQUIRED` must be declared in the class's own body;
+    the part must be one of :data:`PARTS`; every parameter needs a range, a slot
+    no other effect uses and (unless ``grid`` is None) fit values inside its range;
+    ``memory`` names parameters; blind magnitudes lie inside the ranges; the kernel
+    piece exists in :mod:`gprobot.sim.pieces`.  Raises ``TypeError`` naming what is
+    missing.
+    """
+    what = f"effect class {cls.__name__}"
+    missing = [a for a in REQUIRED if a not in cls.__dict__]
+    if missing:
+        raise TypeError(f"{what} does not declare {', '.join(missing)}")
+    if not cls.name or cls.name in EFFECTS:
+        raise TypeError(f"{what}: name {cls.name!r} is empty or taken")
+    if cls.part not in PARTS:
+        raise TypeError(f"{what}: part {cls.part!r} is not one of {', '.join(PARTS)}")
+    params = cls.params()
+    if not params or set(cls.ranges) != set(params) or set(cls.slots) != set(params):
+        raise TypeError(f"{what}: parameters {params} need exactly one range and one slot each")
+    used = {i: (n, p) for n, c in EFFECTS.items() for p, i in c.slots.items()}
+    for p, i in cls.slots.items():
+        if not isinstance(i, int) or i < 0 or i in used:
+            raise TypeError(f"{what}: slot {i!r} of {p} clashes with {used.get(i, 'nothing valid')}")
+    if set(cls.off) - set(params) or set(cls.memory) - set(params) or set(cls.discrete) - set(params) \
+            or set(cls.quantum) - set(params):
+        raise TypeError(f"{what}: off/memory/discrete/quantum name a parameter it does not have")
+    if cls.grid is not None:
+        if set(cls.grid) != set(params):
+            raise TypeError(f"{what}: the fit grid needs values for every parameter {params}")
+        for p, vals in cls.grid.items():
+            lo, hi, _ = cls.ranges[p]
+            if not vals or not all(lo <= v <= hi for v in vals):
+                raise TypeError(f"{what}: fit grid of {p} empty or outside its range")
+    for p, alts in cls.blind.items():
+        lo, hi, _ = cls.ranges[p]
+        if p not in params or not all(lo <= a <= b <= hi for a, b in alts):
+            raise TypeError(f"{what}: blind magnitudes of {p} outside its range")
+    if cls.blind and set(cls.blind) != set(params):
+        raise TypeError(f"{what}: blind magnitudes need every parameter {params}")
+    if not cls.commands_determine:
+        raise TypeError(f"{what}: the simulator's state must be a function of the commands (the memo's "
+                        "exactness); key randomness on (seed, case, step, sonar)")
+    fn = getattr(pieces, cls.piece, None) if cls.piece else None
+    if fn is None or not hasattr(fn, "py_func"):
+        raise TypeError(f"{what}: no compiled kernel piece {cls.piece!r} in gprobot.sim.pieces")
+    EFFECTS[cls.name] = cls
+    return cls
+
+
+@register
 @dataclass(frozen=True)
 class SpecularReflection(Effect):
     """Smooth walls are acoustic mirrors: a ray meeting a wall beyond the critical
@@ -102,15 +201,23 @@ class SpecularReflection(Effect):
 
     name: ClassVar[str] = "specular"
     part: ClassVar[str] = "sensing"
+    in_library: ClassVar[bool] = True
     ranges: ClassVar[dict] = {"critical_deg": (5.0, 80.0, "deg"), "multipath": (0, 1, "")}
+    slots: ClassVar[dict] = {"critical_deg": SPECULAR_ANGLE, "multipath": SPECULAR_MODE}
+    off: ClassVar[dict] = {"critical_deg": 10.0}          # any angle >= pi/2 (rad) is off
+    stochastic: ClassVar[bool] = False
+    memory: ClassVar[tuple] = ()
+    odometry_only: ClassVar[bool] = False
+    commands_determine: ClassVar[bool] = True
+    grid: ClassVar[dict] = {"critical_deg": _lin(5, 80, 16), "multipath": (0, 1)}
+    discrete: ClassVar[tuple] = ("multipath",)
+    blind: ClassVar[dict] = {"critical_deg": [(10.0, 50.0)], "multipath": [(0, 1)]}
+    piece: ClassVar[str] = "specular_ray"
     critical_deg: float = 22.5
     multipath: int = 0
 
-    def apply(self, p):
-        p[SPECULAR_ANGLE] = self.critical_deg * DEG
-        p[SPECULAR_MODE] = float(self.multipath)
 
-
+@register
 @dataclass(frozen=True)
 class BeamWidth(Effect):
     """The real main lobe differs from the nominal +-15 deg cone (side lobes
@@ -121,13 +228,20 @@ class BeamWidth(Effect):
 
     name: ClassVar[str] = "beam"
     part: ClassVar[str] = "sensing"
+    in_library: ClassVar[bool] = True
     ranges: ClassVar[dict] = {"half_deg": (3.0, 42.0, "deg")}
+    slots: ClassVar[dict] = {"half_deg": BEAM_HALF}
+    stochastic: ClassVar[bool] = False
+    memory: ClassVar[tuple] = ()
+    odometry_only: ClassVar[bool] = False
+    commands_determine: ClassVar[bool] = True
+    grid: ClassVar[dict] = {"half_deg": _lin(3, 42, 14)}
+    blind: ClassVar[dict] = {"half_deg": [(5.0, 10.0), (20.0, 40.0)]}
+    piece: ClassVar[str] = "beam_half_angle"
     half_deg: float = 25.0
 
-    def apply(self, p):
-        p[BEAM_HALF] = self.half_deg * DEG
 
-
+@register
 @dataclass(frozen=True)
 class RangeNoise(Effect):
     """Random range error of an echo: Gaussian, sigma = abs + rel * range
@@ -137,15 +251,22 @@ class RangeNoise(Effect):
 
     name: ClassVar[str] = "noise"
     part: ClassVar[str] = "sensing"
+    in_library: ClassVar[bool] = True
     ranges: ClassVar[dict] = {"sigma_m": (0.0, 0.2, "m"), "rel": (0.0, 0.1, "")}
+    slots: ClassVar[dict] = {"sigma_m": NOISE_ABS, "rel": NOISE_REL}
+    stochastic: ClassVar[bool] = True
+    memory: ClassVar[tuple] = ()
+    odometry_only: ClassVar[bool] = False
+    commands_determine: ClassVar[bool] = True
+    grid: ClassVar[dict] = {"sigma_m": (0.0, 0.002, 0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2),
+                            "rel": (0.0, 0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1)}
+    blind: ClassVar[dict] = {"sigma_m": [(0.003, 0.05)], "rel": [(0.0, 0.03)]}
+    piece: ClassVar[str] = "noise_reading"
     sigma_m: float = 0.02
     rel: float = 0.01
 
-    def apply(self, p):
-        p[NOISE_ABS] = self.sigma_m
-        p[NOISE_REL] = self.rel
 
-
+@register
 @dataclass(frozen=True)
 class RingFiring(Effect):
     """The 24 sonars fire one after another, so a reading was taken up to one ring
@@ -155,13 +276,20 @@ class RingFiring(Effect):
 
     name: ClassVar[str] = "ring"
     part: ClassVar[str] = "sensing"
+    in_library: ClassVar[bool] = True
     ranges: ClassVar[dict] = {"period_s": (0.1, 2.0, "s")}
+    slots: ClassVar[dict] = {"period_s": RING_PERIOD}
+    stochastic: ClassVar[bool] = False
+    memory: ClassVar[tuple] = ("period_s",)
+    odometry_only: ClassVar[bool] = False
+    commands_determine: ClassVar[bool] = True
+    grid: ClassVar[dict] = {"period_s": _lin(0.1, 2.0, 20)}
+    blind: ClassVar[dict] = {"period_s": [(0.2, 1.5)]}
+    piece: ClassVar[str] = "ring_fires"
     period_s: float = 0.77
 
-    def apply(self, p):
-        p[RING_PERIOD] = self.period_s
 
-
+@register
 @dataclass(frozen=True)
 class BlindZone(Effect):
     """Polaroid blanking: no echo closer than ``min_m`` to the transducer
@@ -171,13 +299,20 @@ class BlindZone(Effect):
 
     name: ClassVar[str] = "blind"
     part: ClassVar[str] = "sensing"
+    in_library: ClassVar[bool] = True
     ranges: ClassVar[dict] = {"min_m": (0.02, 0.6, "m")}
+    slots: ClassVar[dict] = {"min_m": BLIND_MIN}
+    stochastic: ClassVar[bool] = False
+    memory: ClassVar[tuple] = ()
+    odometry_only: ClassVar[bool] = False
+    commands_determine: ClassVar[bool] = True
+    grid: ClassVar[dict] = {"min_m": _lin(0.02, 0.6, 15)}
+    blind: ClassVar[dict] = {"min_m": [(0.15, 0.5)]}
+    piece: ClassVar[str] = "blind_ray"
     min_m: float = 0.15
 
-    def apply(self, p):
-        p[BLIND_MIN] = self.min_m
 
-
+@register
 @dataclass(frozen=True)
 class Crosstalk(Effect):
     """A sonar hears its neighbour's echo.  NOT in the diagnosis library: it exists
@@ -188,12 +323,18 @@ class Crosstalk(Effect):
     part: ClassVar[str] = "sensing"
     in_library: ClassVar[bool] = False
     ranges: ClassVar[dict] = {"p": (0.0, 1.0, "")}
+    slots: ClassVar[dict] = {"p": CROSSTALK_P}
+    stochastic: ClassVar[bool] = True
+    memory: ClassVar[tuple] = ()
+    odometry_only: ClassVar[bool] = False
+    commands_determine: ClassVar[bool] = True
+    grid: ClassVar[dict] = {"p": _lin(0.0, 1.0, 11)}       # not fitted (out of the library)
+    blind: ClassVar[dict] = {"p": [(0.05, 0.4)]}
+    piece: ClassVar[str] = "crosstalk_reading"
     p: float = 0.3
 
-    def apply(self, p):
-        p[CROSSTALK_P] = self.p
 
-
+@register
 @dataclass(frozen=True)
 class CommandLatency(Effect):
     """Commands reach the motors late (the paper's two processes and the OS
@@ -203,14 +344,23 @@ class CommandLatency(Effect):
     command changes."""
 
     name: ClassVar[str] = "latency"
-    part: ClassVar[str] = "actuation"
+    part: ClassVar[str] = "motion"
+    in_library: ClassVar[bool] = True
     ranges: ClassVar[dict] = {"latency_s": (0.0, 1.5, "s")}
+    slots: ClassVar[dict] = {"latency_s": LATENCY}
+    stochastic: ClassVar[bool] = False
+    memory: ClassVar[tuple] = ("latency_s",)
+    odometry_only: ClassVar[bool] = False
+    commands_determine: ClassVar[bool] = True
+    grid: ClassVar[dict] = {"latency_s": _lin(0.0, 1.5, 16)}
+    discrete: ClassVar[tuple] = ("latency_s",)
+    quantum: ClassVar[dict] = {"latency_s": 0.05}
+    blind: ClassVar[dict] = {"latency_s": [(0.1, 1.0)]}
+    piece: ClassVar[str] = "latency_steps"
     latency_s: float = 0.3
 
-    def apply(self, p):
-        p[LATENCY] = self.latency_s
 
-
+@register
 @dataclass(frozen=True)
 class TurnRateGain(Effect):
     """Rotational slip or a mis-set rotation scale: the robot turns at ``gain``
@@ -219,14 +369,22 @@ class TurnRateGain(Effect):
     scaled; straight segments are unaffected."""
 
     name: ClassVar[str] = "turn_gain"
-    part: ClassVar[str] = "actuation"
+    part: ClassVar[str] = "motion"
+    in_library: ClassVar[bool] = True
     ranges: ClassVar[dict] = {"gain": (0.3, 1.7, "")}
+    slots: ClassVar[dict] = {"gain": TURN_GAIN}
+    off: ClassVar[dict] = {"gain": 1.0}
+    stochastic: ClassVar[bool] = False
+    memory: ClassVar[tuple] = ()
+    odometry_only: ClassVar[bool] = False
+    commands_determine: ClassVar[bool] = True
+    grid: ClassVar[dict] = {"gain": _lin(0.3, 1.7, 29)}
+    blind: ClassVar[dict] = {"gain": [(0.6, 0.95), (1.05, 1.4)]}
+    piece: ClassVar[str] = "turn_gain_rate"
     gain: float = 0.8
 
-    def apply(self, p):
-        p[TURN_GAIN] = self.gain
 
-
+@register
 @dataclass(frozen=True)
 class SpeedScale(Effect):
     """Forward speed differs from 0.1 m/s (battery voltage, a distance scale off
@@ -235,16 +393,23 @@ class SpeedScale(Effect):
     scaled; turning arcs scaled in radius; residual grows along the path."""
 
     name: ClassVar[str] = "speed"
-    part: ClassVar[str] = "actuation"
+    part: ClassVar[str] = "motion"
+    in_library: ClassVar[bool] = True
     ranges: ClassVar[dict] = {"scale": (0.3, 1.7, ""), "decay_per_min": (0.0, 0.2, "1/min")}
+    slots: ClassVar[dict] = {"scale": SPEED_SCALE, "decay_per_min": SPEED_DECAY}
+    off: ClassVar[dict] = {"scale": 1.0}
+    stochastic: ClassVar[bool] = False
+    memory: ClassVar[tuple] = ("decay_per_min",)          # the speed depends on the time
+    odometry_only: ClassVar[bool] = False
+    commands_determine: ClassVar[bool] = True
+    grid: ClassVar[dict] = {"scale": _lin(0.3, 1.7, 29), "decay_per_min": (0.0, 0.02, 0.05, 0.1, 0.2)}
+    blind: ClassVar[dict] = {"scale": [(0.6, 0.95), (1.05, 1.3)], "decay_per_min": [(0.0, 0.0), (0.0, 0.05)]}
+    piece: ClassVar[str] = "speed_factor"
     scale: float = 0.8
     decay_per_min: float = 0.0
 
-    def apply(self, p):
-        p[SPEED_SCALE] = self.scale
-        p[SPEED_DECAY] = self.decay_per_min
 
-
+@register
 @dataclass(frozen=True)
 class AccelerationLimit(Effect):
     """The base ramps to a new velocity instead of stepping (Player rFLEX default
@@ -253,16 +418,23 @@ class AccelerationLimit(Effect):
     reaches the commanded value a few periods late, symmetric at start and stop."""
 
     name: ClassVar[str] = "accel"
-    part: ClassVar[str] = "actuation"
+    part: ClassVar[str] = "motion"
+    in_library: ClassVar[bool] = True
     ranges: ClassVar[dict] = {"rot_rps2": (0.0, 20.0, "rad/s^2"), "trans_mps2": (0.0, 5.0, "m/s^2")}
+    slots: ClassVar[dict] = {"rot_rps2": ROT_ACCEL, "trans_mps2": TRANS_ACCEL}
+    stochastic: ClassVar[bool] = False
+    memory: ClassVar[tuple] = ("rot_rps2", "trans_mps2")
+    odometry_only: ClassVar[bool] = False
+    commands_determine: ClassVar[bool] = True
+    grid: ClassVar[dict] = {"rot_rps2": (0.0, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 5.0, 8.0, 12.0, 20.0),
+                            "trans_mps2": (0.0, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)}
+    blind: ClassVar[dict] = {"rot_rps2": [(0.3, 3.0)], "trans_mps2": [(0.0, 0.0)]}
+    piece: ClassVar[str] = "accel_slew"
     rot_rps2: float = 1.0
     trans_mps2: float = 0.0
 
-    def apply(self, p):
-        p[ROT_ACCEL] = self.rot_rps2
-        p[TRANS_ACCEL] = self.trans_mps2
 
-
+@register
 @dataclass(frozen=True)
 class OdometryDrift(Effect):
     """Odometry integrates distance and heading with scale errors (1.7 % and
@@ -273,20 +445,59 @@ class OdometryDrift(Effect):
 
     name: ClassVar[str] = "odometry"
     part: ClassVar[str] = "odometry"
+    in_library: ClassVar[bool] = True
     ranges: ClassVar[dict] = {"distance": (-0.2, 0.2, ""), "heading": (-0.2, 0.2, "")}
+    slots: ClassVar[dict] = {"distance": ODO_DIST, "heading": ODO_HEAD}
+    stochastic: ClassVar[bool] = False
+    memory: ClassVar[tuple] = ()
+    odometry_only: ClassVar[bool] = True
+    commands_determine: ClassVar[bool] = True
+    grid: ClassVar[dict] = {"distance": _lin(-0.2, 0.2, 21), "heading": _lin(-0.2, 0.2, 21)}
+    blind: ClassVar[dict] = {"distance": [(-0.08, -0.01), (0.01, 0.08)], "heading": [(-0.08, -0.01), (0.01, 0.08)]}
+    piece: ClassVar[str] = "odometry_scales"
     distance: float = 0.02
     heading: float = 0.01
 
-    def apply(self, p):
-        p[ODO_DIST] = self.distance
-        p[ODO_HEAD] = self.heading
 
+# --- derived from the classes ------------------------------------------------
+N_PARAMS = 1 + max(i for c in EFFECTS.values() for i in c.slots.values())
+if sorted(i for c in EFFECTS.values() for i in c.slots.values()) != list(range(N_PARAMS)):
+    raise TypeError("the effects' slots must fill 0 .. N_PARAMS - 1 without a gap")
 
-EFFECTS: dict[str, type[Effect]] = {cls.name: cls for cls in (
-    SpecularReflection, BeamWidth, RangeNoise, RingFiring, BlindZone, Crosstalk,
-    CommandLatency, TurnRateGain, SpeedScale, AccelerationLimit, OdometryDrift)}
+NOMINAL = np.zeros(N_PARAMS)
+for _c in EFFECTS.values():
+    for _p, _v in _c.off.items():
+        NOMINAL[_c.slots[_p]] = _v
+NOMINAL.setflags(write=False)
 
 LIBRARY = tuple(name for name, cls in EFFECTS.items() if cls.in_library)
+
+
+def _slots_where(flag) -> np.ndarray:
+    return np.array(sorted(c.slots[p] for c in EFFECTS.values() for p in c.params() if flag(c, p)),
+                    dtype=np.int64)
+
+
+#: the slots that, away from their nominal value, make the pipeline keep state or draw
+#: random numbers, so that the next state is not a function of (pose, command) alone
+MEMORY_SLOTS = _slots_where(lambda c, p: c.stochastic or p in c.memory)
+#: the slots of the stochastic effects (the replays predict their mean: stripped)
+STOCHASTIC_SLOTS = _slots_where(lambda c, p: c.stochastic)
+for _a in (MEMORY_SLOTS, STOCHASTIC_SLOTS):
+    _a.setflags(write=False)
+
+
+def memoryless(fx: np.ndarray) -> bool:
+    """True when no stochastic effect and no effect with memory is on (Python side of
+    the compiled ``kernel.memoryless``)."""
+    return bool(np.all(fx[MEMORY_SLOTS] == NOMINAL[MEMORY_SLOTS]))
+
+
+def strip_stochastic(fx: np.ndarray) -> np.ndarray:
+    """A copy of ``fx`` with every stochastic effect off (noise, cross-talk)."""
+    f = np.array(fx, dtype=np.float64, copy=True)
+    f[STOCHASTIC_SLOTS] = NOMINAL[STOCHASTIC_SLOTS]
+    return f
 
 
 def pack(effects: Iterable[Effect] = ()) -> np.ndarray:

@@ -29,91 +29,34 @@ from ..fitness import case_raw_fitness
 from ..outcome import REASON_BUMP, REASON_SONAR, REASON_TIME  # noqa: F401 (kernel.REASON_*: the sim's codes)
 from ..outcome import SIM_REASONS as REASONS  # noqa: F401 (kernel.REASONS[code] names a code)
 from . import effects as fx_
-from .raycast import cast_ray, incidence_rad, nearest_wall_m
+from . import pieces
+from .raycast import cast_ray, nearest_wall_m
 
 # --- robot parameter vector (built by simulator.robot_params) -------------
 RP_RADIUS, RP_SPEED, RP_TURN_RATE, RP_DT, RP_T_LIMIT, RP_ABORT, RP_MAX_TR, RP_OFFSET, \
     RP_N_RAYS, RP_HALF, RP_STEPS = range(11)
 N_RP = 11
 
-_FX_SPEC_ANGLE = fx_.SPECULAR_ANGLE
-_FX_SPEC_MODE = fx_.SPECULAR_MODE
-_FX_NOISE_ABS = fx_.NOISE_ABS
-_FX_NOISE_REL = fx_.NOISE_REL
-_FX_RING = fx_.RING_PERIOD
-_FX_BLIND = fx_.BLIND_MIN
-_FX_XTALK = fx_.CROSSTALK_P
-_FX_LATENCY = fx_.LATENCY
-_FX_GAIN = fx_.TURN_GAIN
-_FX_SPEED = fx_.SPEED_SCALE
-_FX_DECAY = fx_.SPEED_DECAY
-_FX_ROT_ACC = fx_.ROT_ACCEL
-_FX_TRANS_ACC = fx_.TRANS_ACCEL
-_FX_ODO_DIST = fx_.ODO_DIST
-_FX_ODO_HEAD = fx_.ODO_HEAD
-_FX_BEAM = fx_.BEAM_HALF
-
-
-# --- counter-based random numbers -----------------------------------------
-@numba.njit(cache=True, nogil=True)
-def _mix64(z):
-    # splitmix64 finaliser (Steele, Lea & Flood 2014)
-    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-    return z ^ (z >> np.uint64(31))
-
-
-@numba.njit(cache=True, nogil=True)
-def hash_uniform(seed, a, b, c, d):
-    """A uniform number in (0, 1) that is a pure function of five integers."""
-    z = _mix64(np.uint64(seed) + np.uint64(0x9E3779B97F4A7C15))
-    z = _mix64(z ^ np.uint64(a))
-    z = _mix64(z ^ np.uint64(b))
-    z = _mix64(z ^ np.uint64(c))
-    z = _mix64(z ^ np.uint64(d))
-    return ((z >> np.uint64(11)) + np.uint64(1)) * (1.0 / 9007199254740994.0)
-
-
-@numba.njit(cache=True, nogil=True)
-def hash_normal(seed, a, b, c):
-    """A standard normal number keyed like :func:`hash_uniform` (Box-Muller)."""
-    u1 = hash_uniform(seed, a, b, c, 0)
-    u2 = hash_uniform(seed, a, b, c, 1)
-    return math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
+hash_uniform = pieces.hash_uniform     # noqa: F401 (the counter-based random numbers live with the pieces)
+hash_normal = pieces.hash_normal       # noqa: F401
 
 
 # --- sensing --------------------------------------------------------------
 @numba.njit(cache=True, nogil=True)
 def ray_effects(world, px, py, dx, dy, t, seg, max_t, fx):
-    """The ray effects on a first hit (t, seg): blind zone, specular loss, multipath.
+    """The ray effects on a first hit (t, seg): blind zone, then specular loss / multipath
+    (``pieces.blind_ray``, ``pieces.specular_ray``).
 
     Returns the range the transducer reports for this ray (``max_t`` = no echo).
     """
-    if seg < 0 or t < fx[_FX_BLIND]:
+    if seg < 0 or pieces.blind_ray(t, fx):
         return max_t
-    crit = fx[_FX_SPEC_ANGLE]
-    if crit >= 0.5 * math.pi or incidence_rad(world, seg, dx, dy) <= crit:
-        return t
-    if fx[_FX_SPEC_MODE] < 0.5:
-        return max_t                   # specular: the echo leaves and never returns
-    # one mirror bounce (multipath): reflect about the wall and follow the ray once more
-    ex = world.segments[seg, 2] - world.segments[seg, 0]
-    ey = world.segments[seg, 3] - world.segments[seg, 1]
-    n = math.hypot(ex, ey)
-    nx = ey / n
-    ny = -ex / n
-    dn = dx * nx + dy * ny
-    rx = dx - 2.0 * dn * nx
-    ry = dy - 2.0 * dn * ny
-    t2, seg2 = cast_ray(world, px + t * dx + 1e-9 * rx, py + t * dy + 1e-9 * ry, rx, ry, max_t - t)
-    if seg2 < 0 or incidence_rad(world, seg2, rx, ry) > crit:
-        return max_t
-    return t + t2
+    return pieces.specular_ray(world, px, py, dx, dy, t, seg, max_t, fx)
 
 
 @numba.njit(cache=True, nogil=True)
 def ray_effects_on(fx):
-    return fx[_FX_BLIND] > 0.0 or fx[_FX_SPEC_ANGLE] < 0.5 * math.pi
+    return pieces.ray_pieces_on(fx)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -132,7 +75,7 @@ def ray_table(bearings, rp, fx):
     loop needs no trigonometry beyond the robot's heading.
     """
     n_rays = int(rp[RP_N_RAYS])
-    half = fx[_FX_BEAM] if fx[_FX_BEAM] > 0.0 else rp[RP_HALF]
+    half = pieces.beam_half_angle(rp[RP_HALF], fx)
     out = np.empty((bearings.shape[0], n_rays + 1, 2))
     for i in range(bearings.shape[0]):
         b = bearings[i]
@@ -158,20 +101,14 @@ def sense(world, x, y, th, rays, rp, fx, seed, case_key, step, readings, scratch
     offset = rp[RP_OFFSET]
     n_rays = rays.shape[1] - 1
     dt = rp[RP_DT]
-    t = step * dt
-    period = fx[_FX_RING]
-    sig_a = fx[_FX_NOISE_ABS]
-    sig_r = fx[_FX_NOISE_REL]
     effects_on = ray_effects_on(fx)
     c = math.cos(th)
     s = math.sin(th)
     n = rays.shape[0]
     for i in range(n):
-        if period > dt and step > 0:
-            phase = i * period / n
-            if math.floor((t - phase) / period) == math.floor((t - dt - phase) / period):
-                scratch[i] = readings[i]      # this sonar did not fire in this period
-                continue
+        if not pieces.ring_fires(i, n, step, dt, fx):
+            scratch[i] = readings[i]      # this sonar did not fire in this period
+            continue
         ax = rays[i, n_rays, 0]
         ay = rays[i, n_rays, 1]
         px = x + radius * (c * ax - s * ay)   # the transducer, on the ring
@@ -190,16 +127,10 @@ def sense(world, x, y, th, rays, rp, fx, seed, case_key, step, readings, scratch
             if r < best:
                 best = r
         if best < max_tr:
-            if sig_a > 0.0 or sig_r > 0.0:
-                best += (sig_a + sig_r * best) * hash_normal(seed, case_key, step, i)
-                best = min(max(best, 0.0), max_tr)
+            best = pieces.noise_reading(best, max_tr, fx, seed, case_key, step, i)
         scratch[i] = best + offset
-    p = fx[_FX_XTALK]
     for i in range(n):
-        r = scratch[i]
-        if p > 0.0 and hash_uniform(seed, case_key, step, i, 7) < p:
-            r = scratch[(i + 1) % n]          # the neighbour's echo arrives first
-        readings[i] = r
+        readings[i] = pieces.crosstalk_reading(scratch, i, n, fx, seed, case_key, step)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -209,9 +140,7 @@ def in_contact(world, x, y, radius):
 
 
 # --- actuation and motion -------------------------------------------------
-@numba.njit(cache=True, nogil=True)
-def latency_steps(fx, dt):
-    return int(round(fx[_FX_LATENCY] / dt))
+latency_steps = pieces.latency_steps     # noqa: F401 (kernel.latency_steps: the queue length - 1)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -232,16 +161,9 @@ def actuate(cmd_turn, cmd_speed, step, rp, fx, queue, act):
     else:                                  # nothing has arrived yet: the start-up command
         w = 0.0
         v = rp[RP_SPEED]
-    w *= fx[_FX_GAIN]
-    v *= max(fx[_FX_SPEED] - fx[_FX_DECAY] * (step * dt) / 60.0, 0.0)
-    acc_w = fx[_FX_ROT_ACC]
-    acc_v = fx[_FX_TRANS_ACC]
-    if acc_w > 0.0:
-        w = act[0] + min(max(w - act[0], -acc_w * dt), acc_w * dt)
-    if acc_v > 0.0:
-        v = act[1] + min(max(v - act[1], -acc_v * dt), acc_v * dt)
-    act[0] = w
-    act[1] = v
+    w = pieces.turn_gain_rate(w, fx)
+    v *= pieces.speed_factor(step, dt, fx)
+    pieces.accel_slew(w, v, act, dt, fx)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -261,7 +183,7 @@ def move(pose, w, v, dt):
 @numba.njit(cache=True, nogil=True)
 def initial_velocity(rp, fx):
     """What the base does at t = 0: already at speed, unless accelerations are limited."""
-    return 0.0 if fx[_FX_TRANS_ACC] > 0.0 else rp[RP_SPEED]
+    return pieces.accel_initial_speed(rp[RP_SPEED], fx)
 
 
 # --- one fitness case -----------------------------------------------------
@@ -270,12 +192,16 @@ CYCLE_TOL = 1e-9   # m and rad: states this close count as the same state
 
 @numba.njit(cache=True, nogil=True)
 def memoryless(fx):
-    """True when the next state is a function of (pose, command) alone: no noise,
-    no crosstalk, no ring timing, no latency, no acceleration limit, no battery
-    decay.  Only then can a repeated state be extrapolated (see :func:`run_case`)."""
-    return (fx[_FX_NOISE_ABS] == 0.0 and fx[_FX_NOISE_REL] == 0.0 and fx[_FX_XTALK] == 0.0
-            and fx[_FX_RING] == 0.0 and fx[_FX_LATENCY] == 0.0 and fx[_FX_ROT_ACC] == 0.0
-            and fx[_FX_TRANS_ACC] == 0.0 and fx[_FX_DECAY] == 0.0)
+    """True when every slot of ``effects.MEMORY_SLOTS`` (the stochastic effects and the
+    effects with memory, from their flags) holds its nominal value: the next state is
+    then a function of (pose, command) alone, so a repeated state can be extrapolated
+    (see :func:`run_case`)."""
+    slots = fx_.MEMORY_SLOTS
+    nominal = fx_.NOMINAL
+    for j in range(slots.shape[0]):
+        if fx[slots[j]] != nominal[slots[j]]:
+            return False
+    return True
 
 
 @numba.njit(cache=True, nogil=True)
@@ -284,6 +210,59 @@ def _same_state(pose, turn, ref):
     d = min(d, 2.0 * math.pi - d)
     return (turn == ref[3] and abs(pose[0] - ref[0]) <= CYCLE_TOL
             and abs(pose[1] - ref[1]) <= CYCLE_TOL and d <= CYCLE_TOL)
+
+
+# Brent's cycle detection state: ref = saved pose x, y, heading, saved command, saved
+# rotation sum (float64[5]); st = skipping still on, saved step, Brent's power (int64[3])
+B_REF_ROT = 4
+B_SKIP, B_REF_K, B_POWER = 0, 1, 2
+
+
+@numba.njit(cache=True, nogil=True)
+def cycle_init(pose, skip, ref, st):
+    """Brent's state at the start of a case: the start pose saved, the command 0."""
+    ref[0] = pose[0]
+    ref[1] = pose[1]
+    ref[2] = pose[2]
+    ref[3] = 0.0
+    ref[B_REF_ROT] = 0.0
+    st[B_SKIP] = 1 if skip else 0
+    st[B_REF_K] = 0
+    st[B_POWER] = 1
+
+
+@numba.njit(cache=True, nogil=True)
+def cycle_save(pose, turn, k, rot, ref, st):
+    """Brent: the state of step ``k`` becomes the saved one, the power doubles."""
+    ref[0] = pose[0]
+    ref[1] = pose[1]
+    ref[2] = pose[2]
+    ref[3] = turn
+    ref[B_REF_ROT] = rot
+    st[B_REF_K] = k
+    st[B_POWER] *= 2
+
+
+@numba.njit(cache=True, nogil=True)
+def cycle_check(pose, turn, k, rot, n_steps, ref, st):
+    """One step of cycle skipping at the top of period ``k`` (state pose, command ``turn``).
+
+    When the state is back at the saved one (within ``CYCLE_TOL``), whole cycles up to
+    the time limit are added at once and skipping stops; else, at steps 1, 3, 7, ...
+    past the saved one, the state is saved.  Returns ``(k, rot, jumped)``.  One piece
+    for :func:`run_case` and the memo (``memo.memo_case``), so both skip alike.
+    """
+    if st[B_SKIP] != 0 and k > st[B_REF_K]:
+        if _same_state(pose, turn, ref):
+            period = k - st[B_REF_K]
+            m = (n_steps - k) // period
+            rot += m * (rot - ref[B_REF_ROT])
+            k += m * period
+            st[B_SKIP] = 0               # finish the remainder step by step
+            return k, rot, True
+        elif k - st[B_REF_K] == st[B_POWER]:
+            cycle_save(pose, turn, k, rot, ref, st)
+    return k, rot, False
 
 
 @numba.njit(cache=True, nogil=True)
@@ -320,35 +299,18 @@ def run_case(codes, spans, start, size, world, pose0, rp, bearings, fx, seed, ca
     queue = np.zeros((latency_steps(fx, dt) + 1, 2))
     act = np.zeros(2)
     act[1] = initial_velocity(rp, fx)
-    odo_w = 1.0 + fx[_FX_ODO_HEAD]
-    odo_v = 1.0 + fx[_FX_ODO_DIST]
+    odo_w, odo_v = pieces.odometry_scales(fx)
     turn = 0.0
     rot_sum = 0.0
     reason = REASON_TIME
-    skip = (not record) and memoryless(fx)
-    ref = np.empty(4)            # Brent: the saved state, its step and rotation sum
-    ref[:3] = pose
-    ref[3] = turn
-    ref_k = 0
-    ref_rot = 0.0
-    power = 1
+    ref = np.empty(5)            # Brent: the saved state (see cycle_check)
+    st = np.empty(3, dtype=np.int64)
+    cycle_init(pose, (not record) and memoryless(fx), ref, st)
     k = 0
     while k < n_steps:
-        if skip and k > ref_k:
-            if _same_state(pose, turn, ref):
-                period = k - ref_k
-                m = (n_steps - k) // period
-                rot_sum += m * (rot_sum - ref_rot)
-                k += m * period
-                skip = False         # finish the remainder step by step
-                if k >= n_steps:
-                    break
-            elif k - ref_k == power:
-                ref[:3] = pose
-                ref[3] = turn
-                ref_k = k
-                ref_rot = rot_sum
-                power *= 2
+        k, rot_sum, jumped = cycle_check(pose, turn, k, rot_sum, n_steps, ref, st)
+        if jumped and k >= n_steps:
+            break
         if in_contact(world, pose[0], pose[1], radius):
             reason = REASON_BUMP
             break

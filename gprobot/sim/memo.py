@@ -149,9 +149,9 @@ def _finish_node(m, world, pose, k, rot, c, post, rays, rp, fx, seed, case_key, 
 
 
 # walker state of one (program, case) job: wf = ref pose x, y, heading, ref command, ref rotation
-# sum; wi = cycle skipping still on, ref step, Brent power (kernel.run_case's variables)
-W_REF_ROT = 4
-W_SKIP, W_REF_K, W_POWER = 0, 1, 2
+# sum; wi = cycle skipping still on, ref step, Brent power (kernel.cycle_check's ref and st)
+W_REF_ROT = kernel.B_REF_ROT
+W_SKIP, W_REF_K, W_POWER = kernel.B_SKIP, kernel.B_REF_K, kernel.B_POWER
 
 
 @numba.njit(cache=True, nogil=True)
@@ -175,13 +175,7 @@ def _walk(codes, spans, start, node, wf, wi, turn_rate, child, kstep, rotn, pose
             if flags[nxt] & POST_JUMP:
                 wi[W_SKIP] = 0
             elif kstep[nxt] - wi[W_REF_K] == wi[W_POWER]:
-                wf[0] = posen[nxt, 0]
-                wf[1] = posen[nxt, 1]
-                wf[2] = posen[nxt, 2]
-                wf[3] = _cmd_value(c, turn_rate)
-                wf[W_REF_ROT] = rotn[nxt]
-                wi[W_REF_K] = kstep[nxt]
-                wi[W_POWER] *= 2
+                kernel.cycle_save(posen[nxt], _cmd_value(c, turn_rate), kstep[nxt], rotn[nxt], wf, wi)
     return node, -1, 0.0, looks
 
 
@@ -276,7 +270,6 @@ def memo_case(codes, spans, offsets, lo, world, pose0, rp, bearings, fx, seed, c
         if jnode[i] < 0:
             continue
         start = offsets[i]
-        ref = wf[i, :4]
         wfi = wf[i]
         wii = wi[i]
         node, c, turn, lk = _walk(codes, spans, start, jnode[i], wfi, wii, turn_rate, child, kstep, rotn,
@@ -299,30 +292,14 @@ def memo_case(codes, spans, offsets, lo, world, pose0, rp, bearings, fx, seed, c
                     queue[j, 1] = aux[node, 3 + 2 * j]
                 for j in range(nb):
                     readings[j] = aux[node, 2 + 2 * q + j]
-            skip = wii[W_SKIP] != 0
-            ref_k = wii[W_REF_K]
-            power = wii[W_POWER]
-            ref_rot = wfi[W_REF_ROT]
             parent = node
             while True:
                 kernel.actuate(turn, speed, k, rp, fx, queue, act)
                 kernel.move(pose, act[0], act[1], dt)
                 rot += act[0] * dt
                 k += 1
-                if skip and k > ref_k:           # kernel.run_case's cycle skipping, verbatim
-                    if kernel._same_state(pose, turn, ref):
-                        period = k - ref_k
-                        mm = (n_steps - k) // period
-                        rot += mm * (rot - ref_rot)
-                        k += mm * period
-                        skip = False
-                        post = True
-                    elif k - ref_k == power:
-                        ref[:3] = pose
-                        ref[3] = turn
-                        ref_k = k
-                        ref_rot = rot
-                        power *= 2
+                k, rot, jumped = kernel.cycle_check(pose, turn, k, rot, n_steps, wfi, wii)   # as run_case
+                post = post or jumped
                 m = _alloc(child, nn, cap)
                 if m < 0:
                     return i

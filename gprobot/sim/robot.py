@@ -14,7 +14,7 @@ import numpy as np
 
 from ..config import RobotConfig, SonarConfig, sonar_bearings_rad
 from . import effects as effects_mod
-from . import kernel
+from . import kernel, pieces
 from .simulator import robot_params
 from .world import World, load_world
 
@@ -88,7 +88,7 @@ class SimRobot:
         kernel.actuate(float(turn_rps), float(speed_mps), self._step, self.rp, self.fx, self._queue, self._act)
         w, v = self._act
         kernel.move(self._pose, w, v, dt)
-        kernel.move(self._odo, w * (1.0 + self.fx[effects_mod.ODO_HEAD]),
-                    v * (1.0 + self.fx[effects_mod.ODO_DIST]), dt)
+        odo_w, odo_v = pieces.odometry_scales(self.fx)
+        kernel.move(self._odo, w * odo_w, v * odo_v, dt)
         self.rotation_sum_rad += w * dt
         self._step += 1

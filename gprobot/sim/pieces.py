@@ -1,0 +1,192 @@
+"""The compiled piece of each effect: what the pipeline does with its slots.
+
+One small ``@numba.njit`` function per effect of :mod:`gprobot.sim.effects`
+(each class names its piece, and registration refuses a class whose piece is
+missing here).  The stages of ``kernel.py`` (``sense``, ``actuate``, the
+odometry beside ``move``), the behavioural memo and the diagnosis' replays
+(``gap/replay.py``) all call these pieces; none repeats what they do.  Each
+reads its effect's slots of the ``float64`` parameter vector ``fx`` by index
+(a vector may be longer than ``effects.N_PARAMS``) and is the identity when
+its effect is off, so the nominal simulator is every piece switched off.
+
+Randomness (range noise, cross-talk) comes from a counter-based hash of (seed,
+case, step, sonar), so results depend neither on thread count nor on order,
+and the state after k periods is a function of the start pose and the
+commands (what the memo needs: ``Effect.commands_determine``).
+"""
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from . import slots as fx_
+from .raycast import cast_ray, incidence_rad
+
+_SPEC_ANGLE = fx_.SPECULAR_ANGLE
+_SPEC_MODE = fx_.SPECULAR_MODE
+_NOISE_ABS = fx_.NOISE_ABS
+_NOISE_REL = fx_.NOISE_REL
+_RING = fx_.RING_PERIOD
+_BLIND = fx_.BLIND_MIN
+_XTALK = fx_.CROSSTALK_P
+_LATENCY = fx_.LATENCY
+_GAIN = fx_.TURN_GAIN
+_SPEED = fx_.SPEED_SCALE
+_DECAY = fx_.SPEED_DECAY
+_ROT_ACC = fx_.ROT_ACCEL
+_TRANS_ACC = fx_.TRANS_ACCEL
+_ODO_DIST = fx_.ODO_DIST
+_ODO_HEAD = fx_.ODO_HEAD
+_BEAM = fx_.BEAM_HALF
+
+
+# --- counter-based random numbers -----------------------------------------
+@numba.njit(cache=True, nogil=True)
+def _mix64(z):
+    # splitmix64 finaliser (Steele, Lea & Flood 2014)
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return z ^ (z >> np.uint64(31))
+
+
+@numba.njit(cache=True, nogil=True)
+def hash_uniform(seed, a, b, c, d):
+    """A uniform number in (0, 1) that is a pure function of five integers."""
+    z = _mix64(np.uint64(seed) + np.uint64(0x9E3779B97F4A7C15))
+    z = _mix64(z ^ np.uint64(a))
+    z = _mix64(z ^ np.uint64(b))
+    z = _mix64(z ^ np.uint64(c))
+    z = _mix64(z ^ np.uint64(d))
+    return ((z >> np.uint64(11)) + np.uint64(1)) * (1.0 / 9007199254740994.0)
+
+
+@numba.njit(cache=True, nogil=True)
+def hash_normal(seed, a, b, c):
+    """A standard normal number keyed like :func:`hash_uniform` (Box-Muller)."""
+    u1 = hash_uniform(seed, a, b, c, 0)
+    u2 = hash_uniform(seed, a, b, c, 1)
+    return math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
+
+
+# --- sensing: per ray -------------------------------------------------------
+@numba.njit(cache=True, nogil=True)
+def blind_ray(t, fx):
+    """Blind zone: True when a first hit at ``t`` (m from the transducer) returns no echo."""
+    return t < fx[_BLIND]
+
+
+@numba.njit(cache=True, nogil=True)
+def specular_ray(world, px, py, dx, dy, t, seg, max_t, fx):
+    """Specular loss and multipath on a first hit (t, seg): the range reported
+    (``max_t`` = no echo)."""
+    crit = fx[_SPEC_ANGLE]
+    if crit >= 0.5 * math.pi or incidence_rad(world, seg, dx, dy) <= crit:
+        return t
+    if fx[_SPEC_MODE] < 0.5:
+        return max_t                   # specular: the echo leaves and never returns
+    # one mirror bounce (multipath): reflect about the wall and follow the ray once more
+    ex = world.segments[seg, 2] - world.segments[seg, 0]
+    ey = world.segments[seg, 3] - world.segments[seg, 1]
+    n = math.hypot(ex, ey)
+    nx = ey / n
+    ny = -ex / n
+    dn = dx * nx + dy * ny
+    rx = dx - 2.0 * dn * nx
+    ry = dy - 2.0 * dn * ny
+    t2, seg2 = cast_ray(world, px + t * dx + 1e-9 * rx, py + t * dy + 1e-9 * ry, rx, ry, max_t - t)
+    if seg2 < 0 or incidence_rad(world, seg2, rx, ry) > crit:
+        return max_t
+    return t + t2
+
+
+@numba.njit(cache=True, nogil=True)
+def ray_pieces_on(fx):
+    """Whether any per-ray piece (blind zone, specular loss) is on: the fast path skips them."""
+    return fx[_BLIND] > 0.0 or fx[_SPEC_ANGLE] < 0.5 * math.pi
+
+
+@numba.njit(cache=True, nogil=True)
+def beam_half_angle(rp_half, fx):
+    """Beam width: the fan's half-angle (rad), ``rp_half`` (the SonarConfig's) when off."""
+    return fx[_BEAM] if fx[_BEAM] > 0.0 else rp_half
+
+
+# --- sensing: per sonar -----------------------------------------------------
+@numba.njit(cache=True, nogil=True)
+def ring_fires(i, n, step, dt, fx):
+    """Ring timing: whether sonar ``i`` of ``n`` takes a new reading in period ``step``
+    (sonar i fires at phase i * period / n of each ring period; one that does not fire
+    keeps its last reading)."""
+    period = fx[_RING]
+    if period > dt and step > 0:
+        t = step * dt
+        phase = i * period / n
+        return math.floor((t - phase) / period) != math.floor((t - dt - phase) / period)
+    return True
+
+
+@numba.njit(cache=True, nogil=True)
+def noise_reading(r, max_tr, fx, seed, case_key, step, i):
+    """Range noise on an echo ``r`` (m, < ``max_tr``): Gaussian, sigma = abs + rel * r."""
+    sig_a = fx[_NOISE_ABS]
+    sig_r = fx[_NOISE_REL]
+    if sig_a > 0.0 or sig_r > 0.0:
+        r += (sig_a + sig_r * r) * hash_normal(seed, case_key, step, i)
+        r = min(max(r, 0.0), max_tr)
+    return r
+
+
+@numba.njit(cache=True, nogil=True)
+def crosstalk_reading(values, i, n, fx, seed, case_key, step):
+    """Cross-talk: sonar i of n reports its neighbour's echo with probability p."""
+    p = fx[_XTALK]
+    if p > 0.0 and hash_uniform(seed, case_key, step, i, 7) < p:
+        return values[(i + 1) % n]            # the neighbour's echo arrives first
+    return values[i]
+
+
+# --- actuation --------------------------------------------------------------
+@numba.njit(cache=True, nogil=True)
+def latency_steps(fx, dt):
+    """Command latency in whole control periods (the length of the command queue - 1)."""
+    return int(round(fx[_LATENCY] / dt))
+
+
+@numba.njit(cache=True, nogil=True)
+def turn_gain_rate(w, fx):
+    """Turn-rate gain: the turn rate the base executes for a commanded ``w``."""
+    return w * fx[_GAIN]
+
+
+@numba.njit(cache=True, nogil=True)
+def speed_factor(step, dt, fx):
+    """Speed scale and battery decay: actual / commanded forward speed in period ``step``."""
+    return max(fx[_SPEED] - fx[_DECAY] * (step * dt) / 60.0, 0.0)
+
+
+@numba.njit(cache=True, nogil=True)
+def accel_slew(w, v, act, dt, fx):
+    """Acceleration limits: slew the base's velocity ``act`` (w, v) toward (w, v) in place."""
+    acc_w = fx[_ROT_ACC]
+    acc_v = fx[_TRANS_ACC]
+    if acc_w > 0.0:
+        w = act[0] + min(max(w - act[0], -acc_w * dt), acc_w * dt)
+    if acc_v > 0.0:
+        v = act[1] + min(max(v - act[1], -acc_v * dt), acc_v * dt)
+    act[0] = w
+    act[1] = v
+
+
+@numba.njit(cache=True, nogil=True)
+def accel_initial_speed(speed, fx):
+    """What the base does at t = 0: already at ``speed``, unless translation is slewed."""
+    return 0.0 if fx[_TRANS_ACC] > 0.0 else speed
+
+
+# --- odometry ---------------------------------------------------------------
+@numba.njit(cache=True, nogil=True)
+def odometry_scales(fx):
+    """Odometry drift: the factors (turn, forward) the odometry integrates the motion with."""
+    return 1.0 + fx[_ODO_HEAD], 1.0 + fx[_ODO_DIST]
