@@ -49,14 +49,17 @@ def test_every_effect_has_a_part_and_a_range_that_is_enforced(name):
     assert not np.array_equal(effects.pack((cls(),)), effects.NOMINAL)
 
 
+OMIT = object()
+
+
 def _declared(**over):
-    """The body of a complete effect class, with some attributes replaced or (None) left out."""
+    """The body of a complete effect class, with some attributes replaced or (OMIT) left out."""
     body = {"name": "probe", "part": "sensing", "in_library": True, "ranges": {"x": (0.0, 1.0, "")},
             "slots": {"x": 99}, "stochastic": False, "memory": (), "odometry_only": False,
             "commands_determine": True, "grid": {"x": (0.0, 0.5, 1.0)}, "blind": {"x": [(0.1, 0.9)]},
             "piece": "blind_ray"}
     body.update(over)
-    ns = {k: v for k, v in body.items() if v is not None}
+    ns = {k: v for k, v in body.items() if v is not OMIT}
     ns["__annotations__"] = {"x": float}
     ns["x"] = 0.5
     return dataclasses.dataclass(frozen=True)(type("Probe", (effects.Effect,), ns))
@@ -72,9 +75,12 @@ def test_a_complete_effect_registers():
 
 @pytest.mark.parametrize("over, why", [
     ({"piece": "no_such_piece"}, "no compiled kernel piece"),
-    ({"piece": None}, "does not declare piece"),
-    ({"stochastic": None, "memory": None}, "does not declare stochastic, memory"),
-    ({"grid": None}, "does not declare grid"),
+    ({"piece": OMIT}, "does not declare piece"),
+    ({"stochastic": OMIT, "memory": OMIT}, "does not declare stochastic, memory"),
+    ({"grid": OMIT}, "does not declare grid"),
+    ({"grid": {"x": ()}}, "fit grid of x empty"),
+    ({"grid": None}, "must name form_of"),
+    ({"grid": None, "form_of": "latency"}, "must name form_of"),          # a form of another part
     ({"grid": {"x": (0.0, 2.0)}}, "fit grid of x empty or outside its range"),
     ({"slots": {"x": effects.LATENCY}}, "clashes with"),
     ({"part": "actuation"}, "is not one of sensing, motion, odometry"),
@@ -93,7 +99,7 @@ def test_an_effect_missing_a_piece_is_refused_at_registration(over, why):
 def test_memoryless_and_stripping_follow_the_flags():
     # what the kernel once listed by hand: noise, cross-talk, ring timing, latency,
     # acceleration limits and battery decay keep state or draw numbers; the rest do not
-    with_memory = {"noise", "crosstalk", "ring", "latency", "accel"}
+    with_memory = {"noise", "crosstalk", "ring", "latency", "accel", "sonar_lag"}
     for name, cls in effects.EFFECTS.items():
         fx = effects.pack((cls(),))
         assert effects.memoryless(fx) == (name not in with_memory) == bool(kernel.memoryless(fx)), name
@@ -106,12 +112,13 @@ def test_memoryless_and_stripping_follow_the_flags():
 
 
 def test_crosstalk_is_the_one_effect_left_out_of_the_library():
-    assert set(effects.EFFECTS) - set(effects.LIBRARY) == {"crosstalk"} and len(effects.LIBRARY) == 10
+    assert set(effects.EFFECTS) - set(effects.LIBRARY) == {"crosstalk"} and len(effects.LIBRARY) == 11
 
 
 @pytest.mark.parametrize("spec, changes", [
     ("specular:critical_deg=20", "sonar"), ("beam:half_deg=35", "sonar"), ("noise:sigma_m=0.05", "sonar"),
     ("ring:period_s=0.8", "sonar"), ("blind:min_m=0.58", "sonar"), ("crosstalk:p=0.5", "sonar"),
+    ("sonar_lag:mask=6710886", "sonar"),
     ("latency:latency_s=0.5", "pose"), ("turn_gain:gain=0.7", "pose"), ("speed:scale=0.7", "pose"),
     ("accel:rot_rps2=0.5", "pose"), ("odometry:distance=0.1,heading=0.1", "odometry")])
 def test_each_effect_changes_what_it_models(spec, changes):
@@ -145,3 +152,24 @@ def test_ring_readings_are_stale_copies():
 def _short():
     from gprobot.config import RobotConfig
     return RobotConfig(time_limit_s=30.0)
+
+
+def test_sonar_lag_reports_the_previous_period_for_its_sonars_only():
+    from gprobot.sim.robot import SimRobot
+    late = effects.BRIDGE_LATE_SONARS
+    lag = effects.parse_spec(f"sonar_lag:mask={effects.sonar_mask(late)}")
+    assert lag[0].sonars() == late and effects.mask_sonars(effects.sonar_mask([1, 24])) == (1, 24)
+    a, b = SimRobot("corridor"), SimRobot("corridor", effects=lag)
+    prev = None
+    for k in range(40):
+        nominal, lagged = a.sonar(), b.sonar()
+        for i in range(24):
+            expect = prev[i] if (i + 1 in late and prev is not None) else nominal[i]
+            assert lagged[i] == expect, (k, i)
+        prev = nominal
+        turn = 0.7 if k % 10 < 5 else -0.7             # turning: the lag shows
+        a.step(turn, 0.1)
+        b.step(turn, 0.1)
+    assert np.array_equal(a.pose, b.pose)              # the motion is untouched
+    with pytest.raises(ValueError):
+        effects.sonar_mask([0])

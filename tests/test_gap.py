@@ -74,6 +74,18 @@ def test_null_pseudo_reality_has_no_residual(tmp):
     assert np.array_equal(b.sim_survival_s, b.log_survival_s) and b.path_distance_m.max() < 1e-5
 
 
+@pytest.mark.parametrize("spec", ["sonar_lag:mask=6710886", "sonar_lag:mask=6710886;ring:period_s=0.5",
+                                  "ring:period_s=0.7"])
+def test_the_replay_applies_the_sensing_timing_exactly_as_the_kernel(tmp, spec):
+    """Sonar lag and ring timing (one rule each, ``pieces``) replayed at the logged poses give
+    the logged readings: the replay and the simulator share the pieces, not copies."""
+    d = _record(tmp, "timing_" + spec.replace(":", "_").replace(";", "_").replace("=", ""), spec, tracker=None)
+    ls = replay.load_logs([d])
+    S = replay.predict_sonar(ls, fx_mod.pack(fx_mod.parse_spec(spec)))
+    assert np.abs(ls.sonar - S).max() < 1e-4                             # log rounding only
+    assert np.abs(ls.sonar - replay.predict_sonar(ls, fx_mod.pack(()))).max() > 0.01   # and it matters
+
+
 def test_null_with_tracker_noise_is_no_gap(tmp):
     doc = diagnosis.diagnose([_record(tmp, "null_trk", "none")]).doc
     assert doc["verdict"] == "none" and doc["effects"] == []

@@ -24,6 +24,8 @@ ALL_EFFECTS = (
     "accel:rot_rps2=1.5,trans_mps2=0.3",
     "odometry:distance=0.02,heading=0.01",
     "noise:sigma_m=0.02;ring:period_s=0.7;latency:latency_s=0.2;accel:rot_rps2=2",
+    "sonar_lag:mask=6710886",
+    "sonar_lag:mask=6710886;ring:period_s=0.5;crosstalk:p=0.1",
 )
 
 

@@ -290,7 +290,7 @@ def diagnose(paths: Sequence[str | Path], env: str | None = None, fitness: str =
         if p.explanation is not None and p.status != "unexplained":
             effects.extend(p.explanation.effects)
             for e in p.explanation.effects:
-                named.append({"name": e.name, "part": p.part, "values": p.explanation.values[e.name],
+                named.append({"name": e.name, "part": p.part, "spec": e.spec(), "values": p.explanation.values[e.name],
                               "uncertainty": p.explanation.uncertainty[e.name]})
         for t in p.tied:
             tied.append(t.names[0])

@@ -55,6 +55,11 @@ GAP_PER_ITEM = {"sensing": 0.004, "motion": 0.02, "odometry": 0.02}
 GAP_Z = {"sensing": 12.0, "motion": 6.0, "odometry": 6.0}
 MIN_SIGMA = {"sensing": 1e-3, "motion": 2e-4, "odometry": 2e-4}
 BOOTSTRAP = 200
+#: a sonar is read as late (the per-sonar lag form) when the lag removes this share of its
+#: misfit (choice: side sonars beside a parallel wall change little while turning, so their
+#: lag removes only 15-30 % of a misfit that is mostly pose noise; a sonar that is not late
+#: gains nothing or loses)
+LAG_MIN_GAIN = 0.05
 #: a pair replaces the single best effect when it gains this much more on held-out runs
 PAIR_MIN_NATS = 20.0
 PAIR_MIN_SHARE = 0.02
@@ -429,12 +434,27 @@ class SensingData(PartData):
         cost = np.array(cost)
         lags = np.argmin(cost, axis=0)
         better = cost[0] - cost[lags, np.arange(len(lags))]
-        lags[better < 0.2 * cost[0]] = 0           # a lag must remove a fifth of the sonar's misfit
+        lags[better < LAG_MIN_GAIN * cost[0]] = 0    # a lag must remove this share of the sonar's misfit
         if not lags.any():
             return []
+        dt = ls.robot.control_period_s
+        if lags.max() <= 1:
+            # one period late: the library's sonar lag, predicted by the simulator itself
+            eff = fx_mod.SonarLag(mask=fx_mod.sonar_mask(np.flatnonzero(lags) + 1))
+            g = f.copy()
+            eff.apply(g)
+            S = self.predict(g)
+            ev = self.evaluate_prediction(S, f[fx_mod.NOISE_ABS], f[fx_mod.NOISE_REL])
+            fit = Fit((eff.name,), self.part, (eff,), {eff.name: {"mask": eff.mask}}, {eff.name: {"mask": 0.0}},
+                      ev, [], [])
+            fit.prediction = S
+            fit.form = {"schedule": "per-sonar lag read from the logs", "late_sonars": list(eff.sonars()),
+                        "late_by_periods": {str(i + 1): int(v) for i, v in enumerate(lags) if v},
+                        "note": "these sonars report the range of the previous control period: the base fires "
+                                "its sonar groups out of step with the control loop (the library's sonar_lag)"}
+            return [fit]
         S = replay.lagged(ls, base, lags)[self.rows]
         ev = self.evaluate_prediction(S, f[fx_mod.NOISE_ABS], f[fx_mod.NOISE_REL])
-        dt = ls.robot.control_period_s
         eff = fx_mod.EFFECTS["ring"](period_s=float(dt * (1 + lags.max())))
         vals = {"period_s": round(float(dt * (1 + lags.max())), 6), "late_sonars": int((lags > 0).sum()),
                 "max_lag_periods": int(lags.max())}
@@ -673,9 +693,16 @@ def _interp_min(pts, tot, cand, shape):
     return v
 
 
+def candidate_of(f: Fit) -> Candidate:
+    """The candidate a fit came from (an effect without a grid, such as the sonar lag,
+    is a form read by its ``form_of`` effect's fit)."""
+    name = f.names[0]
+    return CANDIDATES[name] if name in CANDIDATES else CANDIDATES[fx_mod.EFFECTS[name].form_of]
+
+
 def fit_pair(data: PartData, a: Fit, b: Fit, train, held, rng=None) -> Fit:
     """Two effects of one part together: refit each with the other fixed (one round)."""
-    ca, cb = CANDIDATES[a.names[0]], CANDIDATES[b.names[0]]
+    ca, cb = candidate_of(a), candidate_of(b)
     fb = fit_candidate(data, cb, train, held, context=a.effects, rng=rng)
     fa = fit_candidate(data, ca, train, held, context=fb.effects, rng=rng)
     return Fit(fa.names + fb.names, data.part, fa.effects + fb.effects, {**fa.values, **fb.values},

@@ -40,6 +40,8 @@ TRACKER_SIGMA = (0.005, 0.005)
 #: effect's class (``Effect.blind``).  They span from barely noticeable to strong,
 #: so the validation can measure the detectability threshold.
 BLIND_MAGNITUDES: dict[str, dict] = {n: c.blind for n, c in fx.EFFECTS.items() if c.blind}
+#: the library effects the blind validation draws (those with blind magnitudes)
+BLIND_LIBRARY = tuple(n for n in fx.LIBRARY if n in BLIND_MAGNITUDES)
 BLIND_KINDS = ("null", "single", "pair", "outside")
 
 
@@ -74,7 +76,7 @@ def draw_blind(seed: int, kind: str | None = None) -> tuple[str, tuple[fx.Effect
         kind = BLIND_KINDS[int(rng.choice(4, p=[0.15, 0.5, 0.2, 0.15]))]
     if kind not in BLIND_KINDS:
         raise UsageError(f"unknown blind kind {kind!r}; one of {', '.join(BLIND_KINDS)}")
-    lib = list(fx.LIBRARY)
+    lib = list(BLIND_LIBRARY)
     if kind == "null":
         return kind, ()
     if kind == "single":
@@ -215,6 +217,9 @@ def record_bridge(programs: Sequence[str], effects: Sequence[fx.Effect] | str, r
             _add_tracker(path, np.array(truth_poses), tracker_sigma, rng)
         paths.append(path)
     doc = {"effects": fx.format_spec(effects), "generator": "bridge",
+           # the emulator's own sonar timing relative to the bridge's loop: a known property
+           # of the base, not a hidden effect (fx.SonarLag, docs/gap.md)
+           "timing_effects": [fx.SonarLag().spec()],
            "effect_list": [{"name": e.name, "in_library": e.in_library, **e.magnitudes()} for e in effects],
            "seed": int(seed), "tracker_sigma": None if tracker_sigma is None else list(tracker_sigma),
            "logs": [q.name for q in paths], **(truth_extra or {})}

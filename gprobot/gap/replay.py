@@ -67,17 +67,21 @@ def sense_at_poses(world, poses, steps, rays, rp, fx, out):
 
 
 @numba.njit(cache=True)
-def ring_fire_index(steps, starts, fx, dt, m, out):
-    """Row of the last firing of each sonar at or before each row (``pieces.ring_fires``,
-    the rule ``kernel.sense`` applies).
+def timing_index(steps, starts, fx, dt, m, out):
+    """The row whose at-pose reading each sonar reports at each row, under the sensing
+    timing effects of ``fx`` (``pieces.ring_fires``: the last firing; ``pieces.sonar_lagged``:
+    the previous period's; the rules ``kernel.sense`` applies).
 
     ``starts[j]`` .. ``starts[j+1]`` are the rows of log j, in step order.
     """
+    fired = np.zeros(m, dtype=np.int64)          # row of each sonar's last firing
     for j in range(starts.shape[0] - 1):
         for k in range(starts[j], starts[j + 1]):
             for i in range(m):
-                fires = k == starts[j] or pieces.ring_fires(i, m, steps[k], dt, fx)
-                out[k, i] = k if fires else out[k - 1, i]
+                prev = fired[i]
+                if k == starts[j] or pieces.ring_fires(i, m, steps[k], dt, fx):
+                    fired[i] = k
+                out[k, i] = prev if k > starts[j] and pieces.sonar_lagged(i, fx) else fired[i]
 
 
 @numba.njit(cache=True)
@@ -443,14 +447,14 @@ def at_pose(fx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def timed(ls: LogSet, timing: np.ndarray) -> bool:
     """Whether a timing vector of :func:`at_pose` changes any reading of these logs."""
-    return timing[fx_mod.RING_PERIOD] > ls.robot.control_period_s
+    return timing[fx_mod.RING_PERIOD] > ls.robot.control_period_s or timing[fx_mod.SONAR_LAG] != 0.0
 
 
 def apply_timing(ls: LogSet, base: np.ndarray, timing: np.ndarray) -> np.ndarray:
     """Readings under the sensing timing effects from a full-step replay ``base``
     (exactly kernel.sense's rules, the same compiled pieces)."""
     idx = np.empty(base.shape, dtype=np.int64)
-    ring_fire_index(ls.steps, ls.starts, timing, ls.robot.control_period_s, base.shape[1], idx)
+    timing_index(ls.steps, ls.starts, timing, ls.robot.control_period_s, base.shape[1], idx)
     out = np.empty_like(base)
     gather(base, idx, out)
     return out

@@ -82,6 +82,8 @@ class Tolerances:
             return m["sigma_m"] <= self.noise_sigma_m and m["rel"] <= self.noise_rel
         if n == "ring":
             return m["period_s"] <= self.ring_period_s
+        if n == "sonar_lag":
+            return m["mask"] == 0
         if n == "blind":
             return m["min_m"] <= self.blind_min_m
         if n == "latency":

@@ -42,7 +42,7 @@ from ..errors import UsageError
 from . import pieces
 from .slots import (  # the layout each effect declares its slots in
     SPECULAR_ANGLE, SPECULAR_MODE, NOISE_ABS, NOISE_REL, RING_PERIOD, BLIND_MIN, CROSSTALK_P, LATENCY,
-    TURN_GAIN, SPEED_SCALE, SPEED_DECAY, ROT_ACCEL, TRANS_ACCEL, ODO_DIST, ODO_HEAD, BEAM_HALF)
+    TURN_GAIN, SPEED_SCALE, SPEED_DECAY, ROT_ACCEL, TRANS_ACCEL, ODO_DIST, ODO_HEAD, BEAM_HALF, SONAR_LAG)
 
 DEG = math.pi / 180.0
 
@@ -104,6 +104,9 @@ class Effect:
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
+            if f.type in (int, "int") and isinstance(v, float) and v.is_integer():
+                object.__setattr__(self, f.name, int(v))       # an integer parameter given as 1.0
+                v = int(v)
             if isinstance(v, (int, float)) and not math.isfinite(v):
                 raise ValueError(f"{self.name}: {f.name} must be finite, got {v!r}")
             if f.name in self.ranges:
@@ -179,6 +182,11 @@ def register(cls: type[Effect]) -> type[Effect]:
             raise TypeError(f"{what}: blind magnitudes of {p} outside its range")
     if cls.blind and set(cls.blind) != set(params):
         raise TypeError(f"{what}: blind magnitudes need every parameter {params}")
+    if cls.grid is None and cls.in_library:
+        host = EFFECTS.get(cls.__dict__.get("form_of", ""))
+        if host is None or host.grid is None or host.part != cls.part:
+            raise TypeError(f"{what}: without a fit grid it must name form_of, the library effect of its "
+                            "part whose fit reads its form from the logs")
     if not cls.commands_determine:
         raise TypeError(f"{what}: the simulator's state must be a function of the commands (the memo's "
                         "exactness); key randomness on (seed, case, step, sonar)")
@@ -457,6 +465,57 @@ class OdometryDrift(Effect):
     piece: ClassVar[str] = "odometry_scales"
     distance: float = 0.02
     heading: float = 0.01
+
+
+#: the sonars (1-24) whose readings the emulated B21r reports one control period late
+#: relative to the bridge's loop: its sonar groups 1 and 2 of 4 (``b21/emulator.py``
+#: fires one group every 25 ms, its physics advances once per 0.1 s period)
+BRIDGE_LATE_SONARS = (2, 3, 6, 7, 10, 11, 14, 15, 18, 19, 22, 23)
+
+
+def sonar_mask(sonars: Iterable[int]) -> int:
+    """The ``sonar_lag`` mask of these sonars (numbered 1-24)."""
+    sonars = set(int(s) for s in sonars)
+    if not sonars <= set(range(1, 25)):
+        raise ValueError(f"sonars are numbered 1-24, got {sorted(sonars)}")
+    return sum(1 << (s - 1) for s in sonars)
+
+
+def mask_sonars(mask: int) -> tuple:
+    """The sonars (1-24) of a ``sonar_lag`` mask."""
+    return tuple(i + 1 for i in range(24) if (int(mask) >> i) & 1)
+
+
+@register
+@dataclass(frozen=True)
+class SonarLag(Effect):
+    """The base fires its sonar groups out of step with the control loop, so some
+    sonars report the range of the previous control period, taken at the previous
+    pose.  The emulated B21r fires 4 groups, one every 25 ms, while its physics
+    advances once per 0.1 s period, so relative to the bridge's loop groups 1 and 2
+    (sonars 2, 3, 6, 7, 10, 11, 14, 15, 18, 19, 22, 23) are one period late; a real
+    B21 fires its groups through the period too.  ``mask``: bit i set = sonar i + 1 is
+    late (:func:`sonar_mask`).  Signature: those sonars' readings equal the geometry
+    one period earlier (the residual grows with the turn rate), the others match.
+    Its form (which sonars) is read from the logs by the ring timing's fit."""
+
+    name: ClassVar[str] = "sonar_lag"
+    part: ClassVar[str] = "sensing"
+    in_library: ClassVar[bool] = True
+    ranges: ClassVar[dict] = {"mask": (0, 2 ** 24 - 1, "")}
+    slots: ClassVar[dict] = {"mask": SONAR_LAG}
+    stochastic: ClassVar[bool] = False
+    memory: ClassVar[tuple] = ("mask",)
+    odometry_only: ClassVar[bool] = False
+    commands_determine: ClassVar[bool] = True
+    grid: ClassVar[dict | None] = None        # 2^24 masks: read from the logs, not searched
+    form_of: ClassVar[str] = "ring"
+    blind: ClassVar[dict] = {}                # not drawn: the bridge's own null cases carry it
+    piece: ClassVar[str] = "sonar_lag_hold"
+    mask: int = sonar_mask(BRIDGE_LATE_SONARS)
+
+    def sonars(self) -> tuple:
+        return mask_sonars(self.mask)
 
 
 # --- derived from the classes ------------------------------------------------

@@ -3,7 +3,7 @@
 Pipeline of one control period (spec, ``effects.py``)::
 
     sense:    pose -> ray fan per sonar -> ray effects (specular, blind zone)
-              -> nearest echo -> sensor effects (ring timing, noise, crosstalk)
+              -> nearest echo -> sensor effects (ring timing, noise, sonar lag, crosstalk)
               -> the 24 readings the controller sees (from the centre)
     guards:   contact (disc touches a wall) or any reading < 0.40 m ends the case
     decide:   interpreter.execute (THE interpreter) -> rotation command
@@ -94,7 +94,8 @@ def sense(world, x, y, th, rays, rp, fx, seed, case_key, step, readings, scratch
 
     ``rays`` is :func:`ray_table`.  ``readings`` carries state between steps:
     with ring timing, a sonar that does not fire in this period keeps its
-    previous value.
+    previous value.  ``scratch`` is float64[2 x 24] (:func:`sense_scratch`): its
+    second half holds the lagged sonars' readings between periods (sonar lag).
     """
     radius = rp[RP_RADIUS]
     max_tr = rp[RP_MAX_TR]
@@ -129,8 +130,20 @@ def sense(world, x, y, th, rays, rp, fx, seed, case_key, step, readings, scratch
         if best < max_tr:
             best = pieces.noise_reading(best, max_tr, fx, seed, case_key, step, i)
         scratch[i] = best + offset
+    pieces.sonar_lag_hold(scratch, n, step, dt, fx)
     for i in range(n):
         readings[i] = pieces.crosstalk_reading(scratch, i, n, fx, seed, case_key, step)
+
+
+def sense_scratch(n_sonars: int) -> np.ndarray:
+    """The ``scratch`` of :func:`sense` for ``n_sonars`` sonars."""
+    return np.zeros(2 * n_sonars)
+
+
+def sense_state_width(fx: np.ndarray, n_sonars: int) -> int:
+    """Numbers of sensing state carried from one period to the next: the readings (ring
+    timing keeps them) and, with sonar lag, the held readings (``scratch[n:]``)."""
+    return n_sonars * (2 if fx[fx_.SONAR_LAG] != 0.0 else 1)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -293,7 +306,7 @@ def run_case(codes, spans, start, size, world, pose0, rp, bearings, fx, seed, ca
     odo = pose0.copy()
     rays = ray_table(bearings, rp, fx)
     readings = np.empty(bearings.shape[0])
-    scratch = np.empty(bearings.shape[0])
+    scratch = np.zeros(2 * bearings.shape[0])
     frames = np.empty(size + 1, dtype=np.int64)
     saved = np.empty(size + 1)
     queue = np.zeros((latency_steps(fx, dt) + 1, 2))

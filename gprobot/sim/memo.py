@@ -9,8 +9,9 @@ is in turn a function of what the interpreter sees (the readings and the command
 force).  So two programs that have issued the same commands so far are in the same state,
 and :func:`gprobot.interpreter.execute` run on the stored readings gives each its next
 command exactly as the full simulation would.  This holds for every effect of
-``effects.py`` (none is keyed by anything else); ring timing, latency and acceleration
-limits carry state between periods, which the table stores beside each node (``aux``).
+``effects.py`` (none is keyed by anything else; ``Effect.commands_determine``); ring
+timing, sonar lag, latency and acceleration limits carry state between periods, which the
+table stores beside each node (``aux``).
 
 The table (one per fitness case, kept across generations): a trie of command histories
 as flat arrays.  Node m is the state at the top of one period of ``kernel.run_case``
@@ -137,8 +138,12 @@ def _finish_node(m, world, pose, k, rot, c, post, rays, rp, fx, seed, case_key, 
         for j in range(q):
             aux[m, 2 + 2 * j] = queue[j, 0]
             aux[m, 3 + 2 * j] = queue[j, 1]
-        for j in range(readings.shape[0]):
+        nb = readings.shape[0]
+        for j in range(nb):
             aux[m, 2 + 2 * q + j] = readings[j]
+        if aux.shape[1] >= 2 + 2 * q + 2 * nb:       # sonar lag: the held readings
+            for j in range(nb):
+                aux[m, 2 + 2 * q + nb + j] = scratch[nb + j]
     if readings.min() < rp[kernel.RP_ABORT]:
         status[m] = kernel.REASON_SONAR
         return
@@ -243,7 +248,7 @@ def memo_case(codes, spans, offsets, lo, world, pose0, rp, bearings, fx, seed, c
     rays = kernel.ray_table(bearings, rp, fx)
     nb = bearings.shape[0]
     readings = np.empty(nb)
-    scratch = np.empty(nb)
+    scratch = np.zeros(2 * nb)
     sonar = np.empty(nb)
     rbuf = np.empty(N_RED)
     q = kernel.latency_steps(fx, dt) + 1
@@ -292,6 +297,9 @@ def memo_case(codes, spans, offsets, lo, world, pose0, rp, bearings, fx, seed, c
                     queue[j, 1] = aux[node, 3 + 2 * j]
                 for j in range(nb):
                     readings[j] = aux[node, 2 + 2 * q + j]
+                if aux.shape[1] >= 2 + 2 * q + 2 * nb:
+                    for j in range(nb):
+                        scratch[nb + j] = aux[node, 2 + 2 * q + nb + j]
             parent = node
             while True:
                 kernel.actuate(turn, speed, k, rp, fx, queue, act)
@@ -337,11 +345,12 @@ def memo_population(codes, spans, offsets, lo, world, starts, rp, bearings, fx, 
 
 def aux_width(fx: np.ndarray, rp: np.ndarray, n_sonars: int) -> int:
     """Per-node state beyond the pose: none when the pipeline is memoryless, else the
-    slewed velocities, the latency queue and the 24 readings (ring timing keeps them)."""
+    slewed velocities, the latency queue and the sensing state (``kernel.sense_state_width``:
+    the 24 readings, and the held ones with sonar lag)."""
     if kernel.memoryless(fx):
         return 0
     q = kernel.latency_steps(fx, rp[kernel.RP_DT]) + 1
-    return 2 + 2 * q + n_sonars
+    return 2 + 2 * q + kernel.sense_state_width(fx, n_sonars)
 
 
 class MemoTable:

@@ -40,6 +40,7 @@ _TRANS_ACC = fx_.TRANS_ACCEL
 _ODO_DIST = fx_.ODO_DIST
 _ODO_HEAD = fx_.ODO_HEAD
 _BEAM = fx_.BEAM_HALF
+_LAG = fx_.SONAR_LAG
 
 
 # --- counter-based random numbers -----------------------------------------
@@ -145,6 +146,32 @@ def crosstalk_reading(values, i, n, fx, seed, case_key, step):
     if p > 0.0 and hash_uniform(seed, case_key, step, i, 7) < p:
         return values[(i + 1) % n]            # the neighbour's echo arrives first
     return values[i]
+
+
+@numba.njit(cache=True, nogil=True)
+def sonar_lagged(i, fx):
+    """Sonar lag: whether sonar ``i`` (0-based) reports the previous period's reading."""
+    return (int(fx[_LAG]) >> i) & 1 == 1
+
+
+@numba.njit(cache=True, nogil=True)
+def sonar_lag_hold(scratch, n, step, dt, fx):
+    """Sonar lag on this period's readings ``scratch[:n]`` (before cross-talk): each
+    lagged sonar reports the reading of the previous period instead, held in
+    ``scratch[n:2n]`` (state between periods; in period 0 its own).  A lagged sonar
+    that the ring did not fire keeps its held reading."""
+    if fx[_LAG] == 0.0:
+        return
+    if scratch.shape[0] < 2 * n:
+        raise ValueError("sonar_lag: the sensing scratch must hold 2 x the sonars")
+    for i in range(n):
+        if sonar_lagged(i, fx):
+            if not ring_fires(i, n, step, dt, fx):
+                scratch[i] = scratch[n + i]
+            v = scratch[i]
+            if step > 0:
+                scratch[i] = scratch[n + i]
+            scratch[n + i] = v
 
 
 # --- actuation --------------------------------------------------------------

@@ -20,3 +20,4 @@ TRANS_ACCEL = 12      # translational acceleration limit (m/s^2); 0 = unlimited
 ODO_DIST = 13         # odometry distance scale error (fraction)
 ODO_HEAD = 14         # odometry heading scale error (fraction)
 BEAM_HALF = 15        # beam half-angle (rad); 0 = the nominal SonarConfig
+SONAR_LAG = 16        # sonars that report the previous period's reading (bit i: sonar i + 1)
