@@ -82,7 +82,7 @@ def plan(quick: bool, seed: int, small: bool = False) -> list[dict]:
     """The pseudo-realities: (kind, effects), drawn from seeds the diagnosis never sees."""
     rng = np.random.default_rng([seed, 99])
     cases = []
-    lib = list(fx.LIBRARY)
+    lib = list(recorder.BLIND_LIBRARY)
     singles = ["latency", "specular", "speed"] if quick else lib
     levels = (0.7,) if quick else (0.9,) if small else LEVELS
     for name in singles:
@@ -224,9 +224,16 @@ def case_task(t: dict) -> dict:
     return json.loads(json.dumps(r, default=float))
 
 
+def _found(r: dict) -> list:
+    """The effects named, less the known timing of the loop that wrote the logs (the bridge's
+    sonar lag, ``truth["timing_effects"]``): that is the base's, named for what it is."""
+    known = set(r["truth"].get("timing_effects") or ())
+    return [e for e in r["effects"] if e.get("spec") not in known]
+
+
 def top1(r: dict) -> str:
-    if r["effects"]:
-        return r["effects"][0]["name"]
+    if _found(r):
+        return _found(r)[0]["name"]
     gapped = [p for p in r["parts"].values() if p["has_gap"] and p["best"]]
     if r["verdict"] == "none" or not gapped:
         return "none"
@@ -234,8 +241,9 @@ def top1(r: dict) -> str:
 
 
 def null_clean(r: dict) -> bool:
-    """A null is clean when no effect is named and the verdict is not *unexplained*."""
-    return not r["effects"] and r["verdict"] != "unexplained"
+    """A null is clean when no effect is named (but the known timing of the loop that wrote
+    the logs) and the verdict is not *unexplained*."""
+    return not _found(r) and r["verdict"] != "unexplained"
 
 
 def magnitude_ok(fitted: dict, true: dict) -> dict:
