@@ -111,14 +111,20 @@ def test_memoryless_and_stripping_follow_the_flags():
     assert not kernel.memoryless(fx) and effects.strip_stochastic(fx)[-2:].tolist() == [7.0, 8.0]
 
 
-def test_crosstalk_is_the_one_effect_left_out_of_the_library():
-    assert set(effects.EFFECTS) - set(effects.LIBRARY) == {"crosstalk"} and len(effects.LIBRARY) == 11
+OUTSIDE = {"crosstalk", "dead_sonar"}
+
+
+def test_the_out_of_library_effects_are_left_out_of_the_library():
+    assert set(effects.EFFECTS) - set(effects.LIBRARY) == OUTSIDE and len(effects.LIBRARY) == 11
+    from gprobot.gap import fit, recorder
+    assert not OUTSIDE & set(fit.CANDIDATES) and not OUTSIDE & set(recorder.BLIND_LIBRARY)
 
 
 @pytest.mark.parametrize("spec, changes", [
     ("specular:critical_deg=20", "sonar"), ("beam:half_deg=35", "sonar"), ("noise:sigma_m=0.05", "sonar"),
     ("ring:period_s=0.8", "sonar"), ("blind:min_m=0.58", "sonar"), ("crosstalk:p=0.5", "sonar"),
     ("sonar_lag:mask=6710886", "sonar"),
+    ("dead_sonar:sonar=7", "sonar"),
     ("latency:latency_s=0.5", "pose"), ("turn_gain:gain=0.7", "pose"), ("speed:scale=0.7", "pose"),
     ("accel:rot_rps2=0.5", "pose"), ("odometry:distance=0.1,heading=0.1", "odometry")])
 def test_each_effect_changes_what_it_models(spec, changes):
@@ -173,3 +179,14 @@ def test_sonar_lag_reports_the_previous_period_for_its_sonars_only():
     assert np.array_equal(a.pose, b.pose)              # the motion is untouched
     with pytest.raises(ValueError):
         effects.sonar_mask([0])
+
+
+def test_a_dead_sonar_reads_the_maximum_and_the_others_are_untouched():
+    from gprobot.sim.robot import SimRobot
+    a, b = SimRobot("corridor"), SimRobot("corridor", effects="dead_sonar:sonar=7")
+    for k in range(30):
+        nominal, dead = a.sonar(), b.sonar()
+        assert dead[6] == a.robot.sonar_limit_m and nominal[6] < a.robot.sonar_limit_m
+        assert np.array_equal(np.delete(dead, 6), np.delete(nominal, 6))
+        a.step(0.7, 0.1)
+        b.step(0.7, 0.1)

@@ -42,7 +42,8 @@ from ..errors import UsageError
 from . import pieces
 from .slots import (  # the layout each effect declares its slots in
     SPECULAR_ANGLE, SPECULAR_MODE, NOISE_ABS, NOISE_REL, RING_PERIOD, BLIND_MIN, CROSSTALK_P, LATENCY,
-    TURN_GAIN, SPEED_SCALE, SPEED_DECAY, ROT_ACCEL, TRANS_ACCEL, ODO_DIST, ODO_HEAD, BEAM_HALF, SONAR_LAG)
+    TURN_GAIN, SPEED_SCALE, SPEED_DECAY, ROT_ACCEL, TRANS_ACCEL, ODO_DIST, ODO_HEAD, BEAM_HALF, SONAR_LAG,
+    DEAD_SONAR, SIDE_LOBE_DEG, SIDE_LOBE_P, ABSORB_P, ABSORB_PARITY)
 
 DEG = math.pi / 180.0
 
@@ -516,6 +517,29 @@ class SonarLag(Effect):
 
     def sonars(self) -> tuple:
         return mask_sonars(self.mask)
+
+
+@register
+@dataclass(frozen=True)
+class DeadSonar(Effect):
+    """A failed transducer: sonar ``sonar`` (1-24) always reads the maximum range, as if it
+    never heard an echo.  NOT in the diagnosis library: an out-of-library pseudo-reality
+    (the diagnosis must call it *unexplained*).  Signature: one sonar's readings at the
+    maximum wherever the geometry gives an echo; contact with no sonar abort on its side."""
+
+    name: ClassVar[str] = "dead_sonar"
+    part: ClassVar[str] = "sensing"
+    in_library: ClassVar[bool] = False
+    ranges: ClassVar[dict] = {"sonar": (1, 24, "")}
+    slots: ClassVar[dict] = {"sonar": DEAD_SONAR}
+    stochastic: ClassVar[bool] = False
+    memory: ClassVar[tuple] = ()
+    odometry_only: ClassVar[bool] = False
+    commands_determine: ClassVar[bool] = True
+    grid: ClassVar[dict | None] = None        # out of the library: never fitted
+    blind: ClassVar[dict] = {"sonar": [(1, 24)]}
+    piece: ClassVar[str] = "dead_sonar_reading"
+    sonar: int = 12
 
 
 # --- derived from the classes ------------------------------------------------

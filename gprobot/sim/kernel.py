@@ -129,7 +129,7 @@ def sense(world, x, y, th, rays, rp, fx, seed, case_key, step, readings, scratch
                 best = r
         if best < max_tr:
             best = pieces.noise_reading(best, max_tr, fx, seed, case_key, step, i)
-        scratch[i] = best + offset
+        scratch[i] = pieces.dead_sonar_reading(best + offset, i, max_tr + offset, fx)
     pieces.sonar_lag_hold(scratch, n, step, dt, fx)
     for i in range(n):
         readings[i] = pieces.crosstalk_reading(scratch, i, n, fx, seed, case_key, step)

@@ -41,6 +41,7 @@ _ODO_DIST = fx_.ODO_DIST
 _ODO_HEAD = fx_.ODO_HEAD
 _BEAM = fx_.BEAM_HALF
 _LAG = fx_.SONAR_LAG
+_DEAD = fx_.DEAD_SONAR
 
 
 # --- counter-based random numbers -----------------------------------------
@@ -172,6 +173,12 @@ def sonar_lag_hold(scratch, n, step, dt, fx):
             if step > 0:
                 scratch[i] = scratch[n + i]
             scratch[n + i] = v
+
+
+@numba.njit(cache=True, nogil=True)
+def dead_sonar_reading(r, i, no_echo, fx):
+    """Dead sonar: sonar ``i`` (0-based) of the slot (1-based; 0 = none) reads ``no_echo``."""
+    return no_echo if fx[_DEAD] == i + 1 else r
 
 
 # --- actuation --------------------------------------------------------------

@@ -21,3 +21,8 @@ ODO_DIST = 13         # odometry distance scale error (fraction)
 ODO_HEAD = 14         # odometry heading scale error (fraction)
 BEAM_HALF = 15        # beam half-angle (rad); 0 = the nominal SonarConfig
 SONAR_LAG = 16        # sonars that report the previous period's reading (bit i: sonar i + 1)
+DEAD_SONAR = 17       # a sonar (1-24) that always reads the maximum (no echo); 0 = none
+SIDE_LOBE_DEG = 18    # angle of the secondary lobes off the sonar's axis (deg)
+SIDE_LOBE_P = 19      # probability per ping that a wall in a side lobe shortens the reading
+ABSORB_P = 20         # echo loss probability at grazing incidence on absorbing walls
+ABSORB_PARITY = 21    # absorbing walls: the segments whose index has this parity
