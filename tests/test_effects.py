@@ -99,11 +99,12 @@ def test_an_effect_missing_a_piece_is_refused_at_registration(over, why):
 def test_memoryless_and_stripping_follow_the_flags():
     # what the kernel once listed by hand: noise, cross-talk, ring timing, latency,
     # acceleration limits and battery decay keep state or draw numbers; the rest do not
-    with_memory = {"noise", "crosstalk", "ring", "latency", "accel", "sonar_lag"}
+    with_memory = {"noise", "crosstalk", "ring", "latency", "accel", "sonar_lag", "side_lobe"}
     for name, cls in effects.EFFECTS.items():
         fx = effects.pack((cls(),))
         assert effects.memoryless(fx) == (name not in with_memory) == bool(kernel.memoryless(fx)), name
-        assert np.array_equal(effects.strip_stochastic(fx), effects.NOMINAL) == (name in ("noise", "crosstalk"))
+        assert np.array_equal(effects.strip_stochastic(fx), effects.NOMINAL) == \
+            (name in ("noise", "crosstalk", "side_lobe"))
     decaying = effects.pack(effects.parse_spec("speed:scale=1,decay_per_min=0.05"))
     assert not effects.memoryless(decaying) and not kernel.memoryless(decaying)
     # a longer vector (an extension riding at its end) is read by slot, untouched
@@ -111,7 +112,7 @@ def test_memoryless_and_stripping_follow_the_flags():
     assert not kernel.memoryless(fx) and effects.strip_stochastic(fx)[-2:].tolist() == [7.0, 8.0]
 
 
-OUTSIDE = {"crosstalk", "dead_sonar"}
+OUTSIDE = {"crosstalk", "dead_sonar", "side_lobe"}
 
 
 def test_the_out_of_library_effects_are_left_out_of_the_library():
@@ -125,6 +126,7 @@ def test_the_out_of_library_effects_are_left_out_of_the_library():
     ("ring:period_s=0.8", "sonar"), ("blind:min_m=0.58", "sonar"), ("crosstalk:p=0.5", "sonar"),
     ("sonar_lag:mask=6710886", "sonar"),
     ("dead_sonar:sonar=7", "sonar"),
+    ("side_lobe:angle_deg=35,p=0.5", "sonar"),
     ("latency:latency_s=0.5", "pose"), ("turn_gain:gain=0.7", "pose"), ("speed:scale=0.7", "pose"),
     ("accel:rot_rps2=0.5", "pose"), ("odometry:distance=0.1,heading=0.1", "odometry")])
 def test_each_effect_changes_what_it_models(spec, changes):
@@ -190,3 +192,16 @@ def test_a_dead_sonar_reads_the_maximum_and_the_others_are_untouched():
         assert np.array_equal(np.delete(dead, 6), np.delete(nominal, 6))
         a.step(0.7, 0.1)
         b.step(0.7, 0.1)
+
+
+def test_side_lobes_only_shorten_readings_at_the_given_rate():
+    from gprobot.sim.robot import SimRobot
+    a, b = SimRobot("corridor"), SimRobot("corridor", effects="side_lobe:angle_deg=35,p=0.5")
+    d = []
+    for k in range(100):
+        d.append(b.sonar() - a.sonar())
+        a.step(0.7, 0.1)
+        b.step(0.7, 0.1)
+    d = np.array(d)
+    assert (d <= 1e-12).all()                         # a side-lobe echo is never later
+    assert 0.1 < (d < -1e-9).mean() < 0.5             # at most p of the pings, where a wall lies there

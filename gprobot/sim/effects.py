@@ -542,6 +542,31 @@ class DeadSonar(Effect):
     sonar: int = 12
 
 
+@register
+@dataclass(frozen=True)
+class SideLobe(Effect):
+    """Secondary lobes of the transducer at +-``angle_deg`` off its axis: with probability
+    ``p`` per ping, a wall that a side lobe meets closer than the main lobe's echo returns a
+    weaker, earlier echo, and the reading is shortened to it.  NOT in the diagnosis library
+    (an out-of-library pseudo-reality).  Signature: readings *shorter* than the geometry of
+    the cone, at random, where a wall lies 20-40 deg off a sonar's axis."""
+
+    name: ClassVar[str] = "side_lobe"
+    part: ClassVar[str] = "sensing"
+    in_library: ClassVar[bool] = False
+    ranges: ClassVar[dict] = {"angle_deg": (15.0, 60.0, "deg"), "p": (0.0, 1.0, "")}
+    slots: ClassVar[dict] = {"angle_deg": SIDE_LOBE_DEG, "p": SIDE_LOBE_P}
+    stochastic: ClassVar[bool] = True
+    memory: ClassVar[tuple] = ()
+    odometry_only: ClassVar[bool] = False
+    commands_determine: ClassVar[bool] = True
+    grid: ClassVar[dict | None] = None        # out of the library: never fitted
+    blind: ClassVar[dict] = {"angle_deg": [(20.0, 40.0)], "p": [(0.1, 0.5)]}
+    piece: ClassVar[str] = "side_lobe_reading"
+    angle_deg: float = 30.0
+    p: float = 0.3
+
+
 # --- derived from the classes ------------------------------------------------
 N_PARAMS = 1 + max(i for c in EFFECTS.values() for i in c.slots.values())
 if sorted(i for c in EFFECTS.values() for i in c.slots.values()) != list(range(N_PARAMS)):
@@ -594,7 +619,8 @@ def pack(effects: Iterable[Effect] = ()) -> np.ndarray:
             raise ValueError(f"effect {e.name!r} given twice")
         seen.add(e.name)
         e.apply(p)
-    return p
+    tails = [e.tail() for e in effects if hasattr(e, "tail")]     # the learned effect's tables ride at the end
+    return np.concatenate([p, *tails]) if tails else p
 
 
 def parse_spec(spec: str) -> tuple[Effect, ...]:
@@ -610,6 +636,11 @@ def parse_spec(spec: str) -> tuple[Effect, ...]:
             continue
         name, _, args = part.partition(":")
         name = name.strip()
+        if name == "learned":                # learned:FILE or learned:file=FILE (gprobot/sim/learned.py)
+            from .learned import Learned
+            path = args.strip()
+            out.append(Learned(file=path[len("file="):] if path.startswith("file=") else path))
+            continue
         if name not in EFFECTS:
             raise UsageError(f"unknown effect {name!r} in {spec!r}; known: {', '.join(EFFECTS)}")
         cls = EFFECTS[name]

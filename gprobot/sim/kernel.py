@@ -29,7 +29,7 @@ from ..fitness import case_raw_fitness
 from ..outcome import REASON_BUMP, REASON_SONAR, REASON_TIME  # noqa: F401 (kernel.REASON_*: the sim's codes)
 from ..outcome import SIM_REASONS as REASONS  # noqa: F401 (kernel.REASONS[code] names a code)
 from . import effects as fx_
-from . import pieces
+from . import learned, pieces
 from .raycast import cast_ray, nearest_wall_m
 
 # --- robot parameter vector (built by simulator.robot_params) -------------
@@ -112,8 +112,10 @@ def sense(world, x, y, th, rays, rp, fx, seed, case_key, step, readings, scratch
             continue
         ax = rays[i, n_rays, 0]
         ay = rays[i, n_rays, 1]
-        px = x + radius * (c * ax - s * ay)   # the transducer, on the ring
-        py = y + radius * (s * ax + c * ay)
+        ux = c * ax - s * ay                  # the sonar's axis
+        uy = s * ax + c * ay
+        px = x + radius * ux                  # the transducer, on the ring
+        py = y + radius * uy
         best = max_tr
         for j in range(n_rays):
             lx = rays[i, j, 0]
@@ -127,9 +129,12 @@ def sense(world, x, y, th, rays, rp, fx, seed, case_key, step, readings, scratch
                 r = ray_effects(world, px, py, dx, dy, r, seg, max_tr, fx)
             if r < best:
                 best = r
+        best = pieces.side_lobe_reading(world, px, py, ux, uy, best, max_tr, fx, seed, case_key, step, i)
         if best < max_tr:
             best = pieces.noise_reading(best, max_tr, fx, seed, case_key, step, i)
         scratch[i] = pieces.dead_sonar_reading(best + offset, i, max_tr + offset, fx)
+    if learned.sensing_on(fx):             # the learned effect's draws (docs/learned.md)
+        learned.sense(world, x, y, th, rays, radius, max_tr, fx, seed, case_key, step, scratch[:n])
     pieces.sonar_lag_hold(scratch, n, step, dt, fx)
     for i in range(n):
         readings[i] = pieces.crosstalk_reading(scratch, i, n, fx, seed, case_key, step)
@@ -209,6 +214,8 @@ def memoryless(fx):
     effects with memory, from their flags) holds its nominal value: the next state is
     then a function of (pose, command) alone, so a repeated state can be extrapolated
     (see :func:`run_case`)."""
+    if learned.on(fx):
+        return False              # the learned effect draws numbers and keeps a command history
     slots = fx_.MEMORY_SLOTS
     nominal = fx_.NOMINAL
     for j in range(slots.shape[0]):
@@ -313,6 +320,8 @@ def run_case(codes, spans, start, size, world, pose0, rp, bearings, fx, seed, ca
     act = np.zeros(2)
     act[1] = initial_velocity(rp, fx)
     odo_w, odo_v = pieces.odometry_scales(fx)
+    learned_motion = learned.motion_on(fx)
+    history = np.zeros(2)        # the learned motion's command history
     turn = 0.0
     rot_sum = 0.0
     reason = REASON_TIME
@@ -341,6 +350,8 @@ def run_case(codes, spans, start, size, world, pose0, rp, bearings, fx, seed, ca
             rec_cmd[k, 1] = rp[RP_SPEED]
         actuate(turn, rp[RP_SPEED], k, rp, fx, queue, act)
         move(pose, act[0], act[1], dt)
+        if learned_motion:
+            learned.move(fx, pose, act[0] * dt, turn, k, history)
         move(odo, act[0] * odo_w, act[1] * odo_v, dt)
         rot_sum += act[0] * dt
         k += 1

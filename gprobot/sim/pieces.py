@@ -42,6 +42,8 @@ _ODO_HEAD = fx_.ODO_HEAD
 _BEAM = fx_.BEAM_HALF
 _LAG = fx_.SONAR_LAG
 _DEAD = fx_.DEAD_SONAR
+_SIDE_DEG = fx_.SIDE_LOBE_DEG
+_SIDE_P = fx_.SIDE_LOBE_P
 
 
 # --- counter-based random numbers -----------------------------------------
@@ -173,6 +175,24 @@ def sonar_lag_hold(scratch, n, step, dt, fx):
             if step > 0:
                 scratch[i] = scratch[n + i]
             scratch[n + i] = v
+
+
+@numba.njit(cache=True, nogil=True)
+def side_lobe_reading(world, px, py, ux, uy, r, max_tr, fx, seed, case_key, step, i):
+    """Side lobes: with probability p per ping, the nearest wall met by a secondary lobe at
+    +-angle off the sonar's axis (ux, uy) from the transducer (px, py) shortens the echo
+    ``r`` (m from the transducer)."""
+    p = fx[_SIDE_P]
+    if p <= 0.0 or hash_uniform(seed, case_key, step, i, 11) >= p:
+        return r
+    ca = math.cos(fx[_SIDE_DEG])
+    sa = math.sin(fx[_SIDE_DEG])
+    for k in range(2):
+        sign = 2.0 * k - 1.0
+        t, seg = cast_ray(world, px, py, ux * ca - sign * uy * sa, sign * ux * sa + uy * ca, max_tr)
+        if seg >= 0 and t < r:
+            r = t
+    return r
 
 
 @numba.njit(cache=True, nogil=True)
