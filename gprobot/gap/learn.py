@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import tempfile
+import time
 from pathlib import Path
 from typing import Sequence
 
@@ -42,6 +43,7 @@ NB_TOL_M = 0.05
 ABS_FROM_M = 0.30
 MIN_CELL = 40                 # samples a cell needs before it stands on its own (else backs off)
 MIN_MOTION_CELL = 100
+PERSIST_RATIO = 3.0           # a source that repeats this many times more often than chance follows the place
 MOTION_Z = 3.0                # a cell's mean residual motion is kept when |mean| > z * its s.e.
 #: closed-loop re-runs of each held-out case under the learned effect (noise seeds seed..seed+K-1):
 #: the behaviour levels compare their mean with the log
@@ -114,14 +116,16 @@ def _expected(world, poses, sim, rays, radius, max_tr, fx, out):
         for i in range(m):
             inc = L.axis_incidence(world, poses[k, 0], poses[k, 1], c, s, rays, i, radius, max_tr)
             cell = L.sensing_cell(fx, sim[k], i, inc)
-            at = base + cell * (L.N_MODES + 2 * nq)
+            at = base + cell * L.cell_stride(nq)
             mr = 0.0
             ma = 0.0
+            mj = 0.0
             for q in range(nq):
                 mr += fx[at + L.N_MODES + q] / nq
                 ma += fx[at + L.N_MODES + nq + q] / nq
-            v = fx[at + L.MODE_ABS] * ma
-            for mode in range(L.N_MODES - 1):
+                mj += fx[at + L.N_MODES + 2 * nq + q] / nq
+            v = fx[at + L.MODE_ABS] * ma + fx[at + L.MODE_JUMP] * (sim[k, i] + mj)
+            for mode in range(5):
                 o = (0, -1, 1, -2, 2)[mode]
                 v += fx[at + mode] * (sim[k, (i + o + m) % m] + mr)
             out[k, i] = min(max(v, 0.0), maxr)
@@ -162,7 +166,8 @@ def _group_quantiles(key: np.ndarray, val: np.ndarray, n_keys: int, nq: int) -> 
 
 
 def _sources(Lg: np.ndarray, S: np.ndarray, maxr: float) -> tuple[np.ndarray, np.ndarray]:
-    """The source of each reading (0 self, 1-4 a neighbour, 5 absolute) and its residual."""
+    """The source of each reading (0 self, 1-4 a neighbour, 5 far from every source) and its
+    residual about the source (about its own reading for 5)."""
     ns = S.shape[1]
     idx = np.arange(ns)
     E = np.stack([Lg - S[:, (idx + o) % ns] for o in L.MODE_OFFSETS], axis=0)     # (5, n, 24)
@@ -176,28 +181,31 @@ def _sources(Lg: np.ndarray, S: np.ndarray, maxr: float) -> tuple[np.ndarray, np
     from_nb = (a[0] > SELF_TOL_M) & (nb_err <= NB_TOL_M)
     mode[from_nb] = nb[from_nb]
     resid = np.take_along_axis(E, np.minimum(mode, 4)[None], axis=0)[0]
+    resid[mode == L.MODE_ABS] = E[0][mode == L.MODE_ABS]
     return mode, resid
 
 
-def _robust_var(key: np.ndarray, val: np.ndarray, n_keys: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per key: count and a robust variance ((IQR / 1.349)^2) of its values."""
+def _iqr(key: np.ndarray, val: np.ndarray, n_keys: int) -> tuple[np.ndarray, np.ndarray]:
     cnt, q = _group_quantiles(key, val, n_keys, 4)           # levels 1/8, 3/8, 5/8, 7/8
-    # the 1/8..7/8 spread of a normal is 2 * 1.150 sigma
-    return cnt, ((q[:, 3] - q[:, 0]) / 2.300) ** 2
+    return cnt, q[:, 3] - q[:, 0]
 
 
 def fit_sensing(ls: replay.LogSet, rows: np.ndarray, base_fx: np.ndarray, tables: dict,
                 pose_sigma: tuple[float, float] = (0.0, 0.0), seed: int = 0) -> tuple[np.ndarray, dict]:
     """The sensing tables from the logged readings at ``rows`` against the base simulator.
 
+    Each reading is given a source (:func:`_sources`).  One far from every source is an
+    *absolute* value (a dead sonar, a lost echo) or its own reading plus a *jump* (the
+    nearest ray lost, a farther one heard): per cell, whichever of the two spreads less.
+    The residual about a source is kept as the cell's median offset only: the white
+    range noise is the library's ``noise`` effect, and the rest of the spread follows the
+    geometry (a cone sampled differently, pose noise), so drawing it at random would
+    flip decisions the real sensor takes the same way every time.
+
     ``pose_sigma`` (m, rad): the noise of the logged poses (the diagnosis's tracker
-    estimate).  The residuals at noisy poses are wider than the sensor's, and edges make
-    pose noise look like neighbours' or absolute readings; the same assignment run on a
-    *null* (the simulator against itself at poses perturbed by that noise) measures this,
-    and is taken off each cell: its source shares are subtracted.  A cell's residual spread
-    is kept only as far as it is white noise of the sensor (half the variance of the
-    step-to-step changes, less the pose noise's): the quantiles are shrunk about the
-    median by sqrt(white / var).
+    estimate).  Edges make pose noise look like neighbours' or absolute readings; the same
+    assignment on a *null* (the simulator against itself at poses perturbed by that noise)
+    measures how often, and its source shares are taken off each cell's.
     """
     maxr = tables["max_reading_m"]
     S = replay.predict_sonar(ls, base_fx, rows)
@@ -209,85 +217,113 @@ def fit_sensing(ls: replay.LogSet, rows: np.ndarray, base_fx: np.ndarray, tables
     _cells(ls.world.arrays, np.ascontiguousarray(ls.poses[rows]), np.ascontiguousarray(S), rays,
            ls.rp[kernel.RP_RADIUS], ls.rp[kernel.RP_MAX_TR], fx, cells)
     mode, resid = _sources(Lg, S, maxr)
-    # step-to-step changes of the residual: white noise (the sensor's, the pose's) shows in
-    # them, a residual that follows the geometry (a cone sampled differently) does not
-    same = np.zeros(len(rows), dtype=bool)
-    same[1:] = (ls.log_of[rows][1:] == ls.log_of[rows][:-1]) & (rows[1:] == rows[:-1] + 1)
-    both = same[:, None] & (mode == 0) & np.roll(mode == 0, 1, axis=0)
-    dres = resid - np.roll(resid, 1, axis=0)
     null = pose_sigma[0] > 0.0 or pose_sigma[1] > 0.0
     if null:
         rng = np.random.default_rng([seed, 0x1EA2])
         P = ls.poses[rows] + rng.normal(size=(len(rows), 3)) * np.array([pose_sigma[0], pose_sigma[0], pose_sigma[1]])
-        Sn = replay.predict_sonar_at(ls, base_fx, rows, P)
-        mode_n, resid_n = _sources(S, Sn, maxr)
-    # back off from (sonar, range, incidence, neighbours) to (sonar, range, neighbours), (sonar, range), (sonar)
+        mode_n, _ = _sources(S, replay.predict_sonar_at(ls, base_fx, rows, P), maxr)
+    # back off from (sonar, range, incidence, neighbours) to (sonar, range, neighbours), (sonar, range),
+    # then over all sonars (range, incidence, neighbours), (range): never across range bins, since
+    # a residual means something only at its range
     c = cells.ravel()
     i_of = c // (nr * ni * nn)
     r_of = (c // (ni * nn)) % nr
+    q_of = (c // nn) % ni
     n_of = c % nn
-    levels = [c, (i_of * nr + r_of) * nn + n_of, i_of * nr + r_of, i_of]
-    sizes = [ns * nr * ni * nn, ns * nr * nn, ns * nr, ns]
+    # ... except a sonar that is not like the others (most of its readings far from every
+    # source: dead, stuck), which backs off to itself: what is wrong with it is wrong at every range
+    levels = [c, (i_of * nr + r_of) * nn + n_of, i_of * nr + r_of, i_of, (r_of * ni + q_of) * nn + n_of, r_of]
+    sizes = [ns * nr * ni * nn, ns * nr * nn, ns * nr, ns, nr * ni * nn, nr]
     full = np.arange(sizes[0])
-    fi, fr, fn = full // (nr * ni * nn), (full // (ni * nn)) % nr, full % nn
-    full_keys = [full, (fi * nr + fr) * nn + fn, fi * nr + fr, fi]
+    fi, fr, fq, fn = full // (nr * ni * nn), (full // (ni * nn)) % nr, (full // nn) % ni, full % nn
+    full_keys = [full, (fi * nr + fr) * nn + fn, fi * nr + fr, fi, (fr * ni + fq) * nn + fn, fr]
+    n_levels = len(levels)
+    own = mode == 0
+    spread_L = np.array([np.subtract(*np.quantile(Lg[own[:, i], i], [0.875, 0.125])) if own[:, i].sum() > 10
+                         else np.inf for i in range(ns)])
+    spread_r = np.array([np.subtract(*np.quantile(resid[own[:, i], i], [0.875, 0.125])) if own[:, i].sum() > 10
+                         else 0.0 for i in range(ns)])
+    odd_sonar = ((mode == L.MODE_ABS).mean(axis=0) > 0.5) | (spread_L < 0.5 * spread_r)
     m_flat, res_flat, L_flat = mode.ravel(), resid.ravel(), Lg.ravel()
+    lost = L_flat >= maxr - 1e-6
+    # consecutive periods of one log (flat index k and k - 24: the same sonar, the step before)
+    n_sonar_shift = ns
+    same = np.zeros(len(rows), dtype=bool)
+    same[1:] = (ls.log_of[rows][1:] == ls.log_of[rows][:-1]) & (rows[1:] == rows[:-1] + 1)
+    prev_ok = np.repeat(same, ns)
     nq = tables["n_quantiles"]
-    stride = L.N_MODES + 2 * nq
-    out = np.zeros((sizes[0], stride))
+    out = np.zeros((sizes[0], L.cell_stride(nq)))
     chosen = np.full(sizes[0], -1)
-    shrink_all = np.ones(sizes[0])
-    for lev in range(4):
+    for lev in range(n_levels):
         key = levels[lev]
         cnt = np.bincount(key, minlength=sizes[lev])
-        pm = np.bincount(key * L.N_MODES + m_flat, minlength=sizes[lev] * L.N_MODES).reshape(sizes[lev], L.N_MODES)
+        far = m_flat == L.MODE_ABS
+        # far from every source: absolute or a jump, whichever spreads less in this cell
+        _, iqr_abs = _iqr(key[far & ~lost], L_flat[far & ~lost], sizes[lev])
+        _, iqr_jump = _iqr(key[far & ~lost], res_flat[far & ~lost], sizes[lev])
+        jump_cell = iqr_jump < iqr_abs
+        m_lev = m_flat.copy()
+        m_lev[far & ~lost & jump_cell[key]] = L.MODE_JUMP
+        # a cell whose readings spread less than their residuals about the own reading does not
+        # follow the geometry at all (a stuck sonar): its own-source readings are absolute too
+        own = m_flat == 0
+        _, iqr_L = _iqr(key[own], L_flat[own], sizes[lev])
+        _, iqr_r = _iqr(key[own], res_flat[own], sizes[lev])
+        stuck = iqr_L < 0.5 * iqr_r
+        m_lev[own & stuck[key]] = L.MODE_ABS
+        pm = np.bincount(key * L.N_MODES + m_lev, minlength=sizes[lev] * L.N_MODES).reshape(sizes[lev], L.N_MODES)
         probs_lev = pm / np.maximum(cnt, 1)[:, None]
-        small = m_flat < L.MODE_ABS
-        _, qr = _group_quantiles(key[small], res_flat[small], sizes[lev], nq)
-        vn = np.zeros(sizes[lev])
         if null:
             mn = mode_n.ravel()
             pn = np.bincount(key * L.N_MODES + mn, minlength=sizes[lev] * L.N_MODES).reshape(sizes[lev], L.N_MODES)
             pn = pn / np.maximum(cnt, 1)[:, None]
+            pn[:, L.MODE_JUMP] = pn[:, L.MODE_ABS] * jump_cell            # the null's far readings, split alike
+            pn[:, L.MODE_ABS] *= ~jump_cell
             other = np.maximum(probs_lev[:, 1:] - pn[:, 1:], 0.0)
             probs_lev = np.concatenate([1.0 - other.sum(axis=1, keepdims=True), other], axis=1)
-            sm_n = mn < L.MODE_ABS
-            _, vn = _robust_var(key[sm_n], resid_n.ravel()[sm_n], sizes[lev])
-        # the sensor's own white noise: half the variance of the step-to-step changes, less
-        # the pose noise's share; the rest of the cell's spread follows the geometry, and is
-        # kept as the cell's median offset only (a random draw would flip decisions that the
-        # real sensor takes the same way every time)
-        bf = both.ravel()
-        nd, vd = _robust_var(key[bf], dres.ravel()[bf], sizes[lev])
-        _, vo = _robust_var(key[small], res_flat[small], sizes[lev])
-        white = np.where(nd >= 10, np.maximum(0.5 * vd - vn, 0.0), 0.0)
-        shrink = np.sqrt(np.clip(white / np.maximum(vo, 1e-12), 0.0, 1.0))
-        shrink[vo <= 1e-12] = 0.0
+        near = m_lev < L.MODE_ABS
+        _, qr = _group_quantiles(key[near], res_flat[near], sizes[lev], nq)
         med = 0.5 * (qr[:, nq // 2 - 1] + qr[:, nq // 2])
-        qr = med[:, None] + shrink[:, None] * (qr - med[:, None])
-        big = ~small
-        na, qa = _group_quantiles(key[big], L_flat[big], sizes[lev], nq)
+        qr = np.repeat(med[:, None], nq, axis=1)
+        ab = m_lev == L.MODE_ABS
+        na, qa = _group_quantiles(key[ab], L_flat[ab], sizes[lev], nq)
         qa[na == 0] = maxr
-        take = (chosen < 0) & ((cnt[full_keys[lev]] >= MIN_CELL) | (lev == 3))
+        jm = m_lev == L.MODE_JUMP
+        _, qj = _group_quantiles(key[jm], res_flat[jm], sizes[lev], nq)
+        # persistence: a source other than the own reading that comes back at the next
+        # period far more often than independent draws would (a place, not a ping)
+        pair = prev_ok & (key == np.roll(key, n_sonar_shift))
+        m_prev = np.roll(m_lev, n_sonar_shift)
+        hit = pair & (m_lev == m_prev) & (m_lev != 0)
+        npair = np.bincount(key[pair], minlength=sizes[lev])
+        stay = np.bincount(key[hit], minlength=sizes[lev]) / np.maximum(npair, 1)
+        indep = (probs_lev[:, 1:] ** 2).sum(axis=1)
+        persistent = (npair >= MIN_CELL) & (stay > PERSIST_RATIO * indep) & (probs_lev[:, 1:].sum(axis=1) > 0.01)
+        take = (chosen < 0) & ((cnt[full_keys[lev]] >= MIN_CELL) | (lev == n_levels - 1))
+        if lev == 3:
+            take &= odd_sonar[fi]
         g = full_keys[lev][take]
         probs = probs_lev[g].copy()
         probs[cnt[g] == 0] = 0.0
         probs[cnt[g] == 0, 0] = 1.0            # a sonar never seen: its own reading
         out[take, :L.N_MODES] = probs
         out[take, L.N_MODES:L.N_MODES + nq] = qr[g]
-        out[take, L.N_MODES + nq:] = qa[g]
-        shrink_all[take] = shrink[g]
+        out[take, L.N_MODES + nq:L.N_MODES + 2 * nq] = qa[g]
+        out[take, L.N_MODES + 2 * nq:L.N_MODES + 3 * nq] = qj[g]
+        out[take, -1] = persistent[g]
         chosen[take] = lev
-    names = ("self", "sonar-1", "sonar+1", "sonar-2", "sonar+2", "absolute")
+    names = ("self", "sonar-1", "sonar+1", "sonar-2", "sonar+2", "far")
     info = {"samples": int(len(c)), "source_share": {name: float((m_flat == q).mean()) for q, name in enumerate(names)},
             "cells": int(sizes[0]), "cells_by_level": {name: int((chosen == q).sum()) for q, name in
                                                         enumerate(("sonar,range,incidence,neighbours",
                                                                    "sonar,range,neighbours", "sonar,range",
-                                                                   "sonar"))},
+                                                                   "sonar (odd sonars only)",
+                                                                   "range,incidence,neighbours", "range"))},
+            "odd_sonars": [int(i) + 1 for i in np.flatnonzero(odd_sonar)],
             "pose_sigma": [float(pose_sigma[0]), float(pose_sigma[1])],
+            "persistent_cells": int(out[:, -1].sum()),
             "null_source_share": None if not null else
-            {name: float((mode_n.ravel() == q).mean()) for q, name in enumerate(names)},
-            "median_residual_spread_kept": float(np.median(shrink_all))}
+            {name: float((mode_n.ravel() == q).mean()) for q, name in enumerate(names)}}
     return out.ravel(), info
 
 
@@ -453,8 +489,12 @@ def levels(ls: replay.LogSet, held: Sequence[int], effects: Sequence[fx_mod.Effe
             lv["after"] = v
             lv["reduction"] = closure._reduction(lv["before"], v)
         doc["levels"]["rank_correlation"]["after"] = closure.spearman(surv, b0.log_survival_s)
+        # the gap a perfect model would still show against one realisation of a random reality:
+        # its own draws' mean absolute deviation from their mean (here: the learned model's)
+        floor = float(np.mean([np.abs(b.sim_survival_s - surv).mean() for b in bs]))
         doc["behaviour"]["after_mean_over_draws"] = {"draws": BEHAVIOUR_SEEDS, "sim_survival_s": surv.tolist(),
-                                                     "log_survival_s": b0.log_survival_s.tolist()}
+                                                     "log_survival_s": b0.log_survival_s.tolist(),
+                                                     "draw_spread_survival_s": floor}
     if L.motion_on(fx1):
         mask = np.isin(ls.log_of, list(held))
         r1 = motion_residual(ls, fx1)
@@ -480,13 +520,29 @@ def fallback(ls: replay.LogSet, parts: Sequence, train: Sequence[int], held: Seq
     so an identified library effect still wins.  Writes the file to ``out`` (None: a
     temporary file, not kept) and returns the JSON section.
     """
+    t0 = time.perf_counter()
     unexplained = [p.part for p in parts if p.has_gap and p.status == "unexplained" and p.part in LEARNABLE]
     if not unexplained:
         return {"used": False, "why": "no part is unexplained: the library's explanation (or the nominal "
                                       "simulator) is used", "file": None}
     base = tuple(e for p in parts if p.has_gap and p.status in ("identified", "ambiguous")
                  and p.explanation is not None for e in p.explanation.effects)
-    tables, info = fit(ls, train, base, parts=unexplained, pose_sigma=pose_sigma, seed=seed)
+    # the residual of which physics: the identified effects alone, or with the best (partial)
+    # library fit of the unexplained sensing part too; the training runs choose (R^2 of the readings)
+    bases = [base]
+    for p in parts:
+        if p.part == "sensing" and p.part in unexplained and p.fits:
+            bases.append(base + tuple(p.fits[0].effects))
+    trows = ls.rows(list(train))
+    best = None
+    for b in bases:
+        t, i = fit(ls, train, b, parts=unexplained, pose_sigma=pose_sigma, seed=seed)
+        score = r2(ls.sonar[trows], expected_readings(ls, _fx_with(fx_mod.pack(b), t), trows))
+        i["training_r2_readings"] = score
+        if best is None or (score or -np.inf) > (best[3] or -np.inf) + 1e-3:
+            best = (b, t, i, score)
+    base, tables, info = best[0], best[1], best[2]
+    info["bases_tried"] = [fx_mod.format_spec(b) for b in bases]
     keep = out is not None
     tmpdir = None
     if not keep:
@@ -510,6 +566,7 @@ def fallback(ls: replay.LogSet, parts: Sequence, train: Sequence[int], held: Seq
                                       "learned": prediction_quality(ls, held, fx_mod.pack(used), rows)}}
         if not keep:
             doc["note"] = "the learned file was not kept: give --learned-out FILE or --report DIR"
+        doc["elapsed_s"] = round(time.perf_counter() - t0, 2)
         return doc
     finally:
         if tmpdir is not None:

@@ -14,11 +14,12 @@ Model class: binned empirical conditional distributions (docs/learned.md says wh
 * **sensing** - for each sonar's reading, given the sonar, the simulated
   reading's range bin, the incidence of its axis on the wall it meets, and
   whether a neighbouring sonar (+-1, +-2, i.e. +-15 and +-30 deg) simulates a
-  much shorter range: the probabilities of six *sources* (the sonar's own
-  simulated reading, one of its four neighbours' - cross-talk, side lobes - or
-  an absolute value - a dead or stuck sonar, an absorbed echo) and the
-  quantiles of the residual around the source (or of the absolute value).
-  A reading is drawn with the project's counter-based hash of (seed, case,
+  much shorter range: the probabilities of seven *sources* (the sonar's own
+  simulated reading, one of its four neighbours' - cross-talk, side lobes -, an
+  absolute value - a dead or stuck sonar, a lost echo -, or its own reading plus
+  a jump - the nearest ray's echo lost, a farther one heard) and the quantiles of
+  the residual about the source, of the absolute value and of the jump.
+  A reading is drawn with the project's counter-based hash (``pieces.hash_uniform``) of (seed, case,
   step, sonar), so runs do not depend on thread count.
 * **actuation** - the mean residual motion per period (along-track, lateral,
   heading) given the command history: the sign of this period's and the
@@ -42,7 +43,7 @@ import numpy as np
 
 from ..errors import UsageError
 from . import effects as _effects
-from . import kernel as _kernel    # kernel imports this module too: its functions resolve at compile time
+from . import pieces
 from .raycast import cast_ray, incidence_rad
 
 FORMAT = "gprobot-learned"
@@ -55,9 +56,24 @@ H_MAGIC, H_VERSION, H_NS, H_NR, H_NI, H_NN, H_NQ, H_SENS, H_MOT, H_REDGES, H_IED
     H_NC, H_CEDGES, H_MAXR, H_NB_BINS = range(16)
 N_HEADER = 16
 
-N_MODES = 6            # sources of a reading: self, i-1, i+1, i-2, i+2, absolute
-MODE_SELF, MODE_ABS = 0, 5
+N_MODES = 7            # sources of a reading: self, i-1, i+1, i-2, i+2, absolute, self + a jump
+MODE_SELF, MODE_ABS, MODE_JUMP = 0, 5, 6
 MODE_OFFSETS = (0, -1, 1, -2, 2)      # the sonar a source reads from, relative to i
+N_TABLES = 3           # quantile tables per cell: the residual about a source, the absolute value, the jump
+
+
+@numba.njit(cache=True, nogil=True)
+def cell_stride(nq):
+    """Floats per sensing cell: the source probabilities, three quantile tables, and the
+    cell's persistence flag (1: the source follows the place, not the ping)."""
+    return N_MODES + N_TABLES * nq + 1
+
+
+#: the grain of the frozen random field that persistent cells draw from (m, rad)
+FIELD_CELL_M = 0.05
+FIELD_CELL_RAD = 5.0 * math.pi / 180.0
+
+
 N_CMD = 3              # turn command sign: -, 0, +
 
 
@@ -137,7 +153,7 @@ def draw_reading(fx, sim, i, cell, u_mode, u_q):
     b = _N_PARAMS
     ns = int(fx[b + H_NS])
     nq = int(fx[b + H_NQ])
-    at = b + int(fx[b + H_SENS]) + cell * (N_MODES + 2 * nq)
+    at = b + int(fx[b + H_SENS]) + cell * cell_stride(nq)
     maxr = fx[b + H_MAXR]
     m = 0
     acc = fx[at]
@@ -146,6 +162,8 @@ def draw_reading(fx, sim, i, cell, u_mode, u_q):
         acc += fx[at + m]
     if m == MODE_ABS:
         v = _quantile(fx, at + N_MODES + nq, nq, u_q)
+    elif m == MODE_JUMP:
+        v = sim[i] + _quantile(fx, at + N_MODES + 2 * nq, nq, u_q)
     else:
         if m == 0:
             src = sim[i]
@@ -169,11 +187,24 @@ def sense(world, x, y, th, rays, rp_radius, rp_max_tr, fx, seed, case_key, step,
     sim = readings.copy()
     c = math.cos(th)
     s = math.sin(th)
+    b = _N_PARAMS
+    stride = cell_stride(int(fx[b + H_NQ]))
+    base = b + int(fx[b + H_SENS])
+    # a persistent cell draws from a random field frozen over the place and heading (an
+    # echo lost at this wall from here is lost at the next period too); the others per ping
+    qx = np.uint64(int(math.floor(x / FIELD_CELL_M)) + (1 << 30))
+    qy = np.uint64(int(math.floor(y / FIELD_CELL_M)) + (1 << 30))
+    qt = int(math.floor((th % (2.0 * math.pi)) / FIELD_CELL_RAD))
     for i in range(n):
         inc = axis_incidence(world, x, y, c, s, rays, i, rp_radius, rp_max_tr)
         cell = sensing_cell(fx, sim, i, inc)
-        readings[i] = draw_reading(fx, sim, i, cell, _kernel.hash_uniform(seed, case_key, step, i, 21),
-                                   _kernel.hash_uniform(seed, case_key, step, i, 22))
+        if fx[base + cell * stride + stride - 1] > 0.5:
+            u1 = pieces.hash_uniform(seed, qx, qy, qt * n + i, 23)
+            u2 = pieces.hash_uniform(seed, qx, qy, qt * n + i, 24)
+        else:
+            u1 = pieces.hash_uniform(seed, case_key, step, i, 21)
+            u2 = pieces.hash_uniform(seed, case_key, step, i, 22)
+        readings[i] = draw_reading(fx, sim, i, cell, u1, u2)
 
 
 @numba.njit(cache=True, nogil=True)
