@@ -14,7 +14,7 @@ import numpy as np
 
 from ..config import RobotConfig, SonarConfig, sonar_bearings_rad
 from . import effects as effects_mod
-from . import kernel, pieces
+from . import kernel, learned, pieces
 from .simulator import robot_params
 from .world import World, load_world
 
@@ -51,6 +51,7 @@ class SimRobot:
         self._act[1] = kernel.initial_velocity(self.rp, self.fx)
         self._step = 0
         self._sensed_at = -1
+        self._history = np.zeros(2)    # the learned motion's command history
         self.rotation_sum_rad = 0.0
 
     @property
@@ -88,6 +89,8 @@ class SimRobot:
         kernel.actuate(float(turn_rps), float(speed_mps), self._step, self.rp, self.fx, self._queue, self._act)
         w, v = self._act
         kernel.move(self._pose, w, v, dt)
+        if learned.motion_on(self.fx):
+            learned.move(self.fx, self._pose, w * dt, float(turn_rps), self._step, self._history)
         odo_w, odo_v = pieces.odometry_scales(self.fx)
         kernel.move(self._odo, w * odo_w, v * odo_v, dt)
         self.rotation_sum_rad += w * dt

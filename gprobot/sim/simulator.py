@@ -16,7 +16,7 @@ from .. import tree
 from ..config import RobotConfig, SonarConfig, sonar_bearings_rad
 from ..interpreter import Program
 from . import effects as effects_mod
-from . import kernel
+from . import kernel, learned
 from . import memo as memo_mod
 from ..fitness import FitnessResult, case_raw_fitness, fitness_code
 from .world import World, load_world
@@ -158,7 +158,7 @@ class Simulator:
             if self.threads is not None:
                 numba.set_num_threads(max(1, min(int(self.threads), numba.config.NUMBA_NUM_THREADS)))
             try:
-                if self.memo:
+                if self.memo and not learned.on(self.fx):    # learned effect: plain kernel (docs/learned.md)
                     self.memo_table().evaluate(population, self.world.arrays, self.starts, self.rp,
                                                self.bearings, self.fx, self.seed, self.kind,
                                                survival, rotation, reason, raw)
