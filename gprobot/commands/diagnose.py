@@ -19,14 +19,22 @@ def register(parser: argparse.ArgumentParser) -> None:
                         help="override one materiality tolerance (repeatable), e.g. decision_flip_share=0.05 "
                              "or turn_gain=0.05; the keys and defaults are gprobot.gap.tolerance.Tolerances "
                              "(docs/gap.md)")
+    parser.add_argument("--learned-out", default=None, metavar="FILE",
+                        help="where to write the learned effect when the library leaves a part unexplained "
+                             "(default: DIR/learned.npz with --report DIR, else not kept); use it as "
+                             "--effects learned:FILE (docs/learned.md)")
+    parser.add_argument("--no-learned", action="store_true",
+                        help="do not fit the learned effect, even when a part stays unexplained")
 
 
 def run(args) -> int:
     from ..gap import diagnosis, report, tolerance
     from .common import print_json
     tol = tolerance.parse_overrides(args.tolerance)
+    from pathlib import Path
+    learned_out = args.learned_out or (str(Path(args.report) / "learned.npz") if args.report else None)
     d = diagnosis.diagnose(args.logs, env=args.env, fitness=args.fitness, seed=args.seed, progress=not args.json,
-                           tolerances=tol)
+                           tolerances=tol, learned=not args.no_learned, learned_out=learned_out)
     if args.report:
         path = report.write(d, args.report)
         if not args.json:

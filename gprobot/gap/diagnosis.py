@@ -18,7 +18,7 @@ from tqdm import tqdm
 
 from ..errors import UsageError
 from ..sim import effects as fx_mod
-from . import closure, fit, replay, tolerance
+from . import closure, fit, learn, replay, tolerance
 
 MAX_FIT_ROWS = 12000   # steps replayed per sensing candidate evaluation (subsampled evenly)
 
@@ -138,10 +138,13 @@ def behaviour_gap_m(b: replay.Behaviour, speed_mps: float) -> float:
 
 def diagnose(paths: Sequence[str | Path], env: str | None = None, fitness: str = "sqrt", seed: int = 0,
              progress: bool = False, max_fit_rows: int = MAX_FIT_ROWS,
-             tolerances: tolerance.Tolerances | None = None) -> Diagnosis:
+             tolerances: tolerance.Tolerances | None = None, learned: bool = True,
+             learned_out: str | Path | None = None) -> Diagnosis:
     """Where the gap lies, which effect causes it and how far it shrinks, from the logs alone.
 
-    ``tolerances`` (default :data:`tolerance.DEFAULT`) say what is material.
+    ``tolerances`` (default :data:`tolerance.DEFAULT`) say what is material.  When a part
+    stays *unexplained* and ``learned`` is on, the learned effect is fitted as the fallback
+    (:func:`learn.fallback`, docs/learned.md) and written to ``learned_out`` (None: not kept).
     """
     tol = tolerances or tolerance.DEFAULT
     t0 = time.perf_counter()
@@ -397,6 +400,11 @@ def diagnose(paths: Sequence[str | Path], env: str | None = None, fitness: str =
         "warnings": list(ls.warnings),
         "elapsed_s": round(time.perf_counter() - t0, 2),
     }
+    # the fallback when the library leaves a part unexplained (docs/learned.md)
+    doc["learned"] = learn.fallback(ls, parts, train, held, rows, after_effects, clo, out=learned_out,
+                                    fitness=fitness, seed=seed, pose_sigma=(sig_xy, sig_th)) \
+        if learned else {"used": False, "why": "off (--no-learned)", "file": None}
+    doc["model_used"] = "learned" if doc["learned"]["used"] else "library"
     bar.close()
     d = Diagnosis(doc, ls, train, held, after_effects, S_all, extra.get("sonar_after"), (rng_m, inc),
                   extra.get("beh_before"), extra.get("beh_after"), mres0, extra.get("motion_after"), extra)

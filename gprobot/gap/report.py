@@ -44,6 +44,8 @@ def summary(doc: dict) -> str:
             red = lv[k]["reduction"]
             lines.append(f"  held-out {k}: {lv[k]['before']:.4g} -> {lv[k]['after']:.4g}"
                          + ("" if red is None else f" ({100 * red:+.0f} % reduction)"))
+    from .learn import summary_lines
+    lines.extend(summary_lines(doc))
     for w in doc["warnings"]:
         lines.append(f"  warning: {w}")
     lines.append(f"  ({doc['logs']['n']} logs, {doc['logs']['steps']} steps, poses from {doc['pose_source']}, "
