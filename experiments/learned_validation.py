@@ -1,0 +1,310 @@
+"""Validation of the learned effect (issue 14, item 4).
+
+Out-of-library pseudo-realities from both generators of the diagnosis's blind
+validation - the foreign generator (cross-talk, a dead sonar, side-lobe echoes,
+angle-dependent absorption) and gprobot's own simulator (cross-talk, and
+whichever out-of-library effects its library holds) - plus a few library cases.
+Each case is recorded, diagnosed from the logs alone (``diagnose(...,
+learned_out=...)``: the diagnosis fits the learned effect when a part stays
+*unexplained*), and scored against the sealed truth:
+
+* held-out closure at every level (sonar, motion, survival, fitness, path, rank
+  correlation) for the learned effect next to the best library fit;
+* prediction quality in seed 000's terms: held-out R^2 of the next pose's
+  displacement (world x, y; heading) over one window, and of the readings;
+* library cases: the learned effect is never used where the library effect is
+  identified;
+* transfer: controllers evolved with the learned effect against controllers
+  evolved nominally, both tested in the pseudo-reality (the paper's 8 of 10).
+
+    python experiments/learned_validation.py                # the full run (docs/learned.md)
+    python experiments/learned_validation.py --quick        # CI smoke: *_quick files
+
+Cases and transfer runs are gprobot.runner tasks (``--workers``/``--scheduler``,
+cached one file each under ``--cache``, so a stopped run resumes).  Results:
+``OUT/learned_validation[_quick].json`` (default docs/learned/).
+"""
+from __future__ import annotations
+
+import argparse
+import base64
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from gprobot.gap import diagnosis, recorder, truth  # noqa: E402  (the scorer may read the truth)
+from gprobot.sim import effects as fx  # noqa: E402
+
+PROGS = ["(IFLTE FR FL TL TR)",
+         "(IFLTE FM MSD (IFLTE FR FL TL TR) (IFLTE BR EDG TR (IFLTE FR EDG TL RHALT)))",
+         "(IFLTE FL EDG TR (IFLTE FR EDG TL RHALT))",
+         "(IFLTE BL FL FL TL)"]
+
+FOREIGN_OUTSIDE = ("crosstalk:p=0.25", "crosstalk:p=0.4",
+                   "dead_sonar:index=16,stuck_m=0.6", "dead_sonar:index=8,stuck_m=0",
+                   "side_lobe:angle_deg=30,range_m=1.0,p=0.5", "side_lobe:angle_deg=25,range_m=1.5,p=1",
+                   "absorption:range_m=2.5,exponent=2", "absorption:range_m=3.5,exponent=4")
+GPROBOT_OUTSIDE = ("crosstalk:p=0.25", "crosstalk:p=0.4")
+#: gprobot's own out-of-library effects beyond cross-talk, used with their defaults where the library has them
+GPROBOT_EXTRA = ("dead_sonar", "side_lobe", "absorption")
+LIBRARY = (("gprobot", "specular:critical_deg=30"), ("gprobot", "turn_gain:gain=0.8"),
+           ("foreign", "latency:latency_s=0.6"))
+
+
+def cases(quick: bool) -> list[dict]:
+    if quick:
+        return [{"generator": "foreign", "kind": "outside", "spec": "dead_sonar:index=16,stuck_m=0.6"},
+                {"generator": "gprobot", "kind": "outside", "spec": "crosstalk:p=0.4"},
+                {"generator": "gprobot", "kind": "library", "spec": "specular:critical_deg=30"}]
+    out = [{"generator": "foreign", "kind": "outside", "spec": s} for s in FOREIGN_OUTSIDE]
+    out += [{"generator": "gprobot", "kind": "outside", "spec": s} for s in GPROBOT_OUTSIDE]
+    out += [{"generator": "gprobot", "kind": "outside", "spec": n} for n in GPROBOT_EXTRA
+            if n in fx.EFFECTS and not fx.EFFECTS[n].in_library]
+    out += [{"generator": g, "kind": "library", "spec": s} for g, s in LIBRARY]
+    return out
+
+
+def _generate(case: dict, logs: Path, sealed: Path, runs: int, T: float, seed: int) -> None:
+    extra = {"kind": case["kind"]}
+    if case["generator"] == "gprobot":
+        recorder.record(PROGS, fx.parse_spec(case["spec"]), runs, logs, seed=seed, time_limit_s=T,
+                        truth_path=sealed, truth_extra=extra)
+    else:
+        from gprobot.foreign import generate
+        generate(PROGS, case["spec"], runs, logs, seed=seed, time_limit_s=T, truth_path=sealed, truth_extra=extra)
+
+
+def case_task(t: dict) -> dict:
+    """Record, diagnose (with the learned fallback) and score one case; the learned file
+    travels back inside the result (base64), so workers need no shared file system."""
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        logs, sealed = tmp / "logs", tmp / "logs.truth.json"
+        _generate(t, logs, sealed, t["runs"], t["time_limit_s"], t["seed"])
+        t0 = time.perf_counter()
+        d = diagnosis.diagnose([logs], seed=t["seed"], learned_out=tmp / "learned.npz")
+        dt = time.perf_counter() - t0
+        tr = truth.unseal(sealed)
+        doc = d.doc
+        lrn = doc.get("learned") or {"used": False}
+        blob = None
+        if lrn.get("used") and lrn.get("file"):
+            blob = base64.b64encode(Path(lrn["file"]).read_bytes()).decode()
+            lrn = {k: v for k, v in lrn.items() if k not in ("file", "spec")}
+    r = {"generator": t["generator"], "kind": t["kind"], "spec": t["spec"], "truth_effects": tr.get("effects"),
+         "verdict": doc["verdict"], "model_used": doc.get("model_used"),
+         "named": [e["name"] for e in doc["effects"]], "library_spec": doc["spec"],
+         "parts": {k: v["status"] for k, v in doc["parts"].items()},
+         "library_closure": doc["closure"]["levels"], "learned": lrn, "learned_npz_b64": blob,
+         "diagnosis_s": dt, "steps": doc["logs"]["steps"]}
+    return json.loads(json.dumps(r, default=float))
+
+
+# --- transfer -----------------------------------------------------------------------
+TEST_POSE_SEED = 12345
+TEST_NOISE_SEED = 777
+
+
+def _reality_survivals(generator: str, spec: str, program: str, n: int, T: float) -> list:
+    """Survival (s) of ``program`` over n fixed test starts in the pseudo-reality itself."""
+    if generator == "foreign":
+        from gprobot.foreign import effects as FE
+        from gprobot.foreign import generator as G
+        from gprobot.foreign.environment import load_environment
+        from gprobot.interpreter import Program
+        env = load_environment("corridor")
+        prog = Program.parse(program)
+        steps = int(round(T / 0.1))
+        out = []
+        for r in range(n):
+            pose = G.start_pose(env, TEST_POSE_SEED, r)
+            res = G.simulate(prog, env, pose, FE.parse_spec(spec), steps, G._run_key(TEST_NOISE_SEED, 0, r))
+            out.append(round(float(res["t_end"]), 1))
+        return out
+    from gprobot.config import RobotConfig
+    from gprobot.sim.simulator import Simulator
+    from gprobot.sim.world import load_world
+    from gprobot.tree import Population
+    world = load_world("corridor")
+    robot = RobotConfig(time_limit_s=T)
+    tests = recorder.start_poses(world, n, TEST_POSE_SEED, robot.radius_m)
+    sim = Simulator(world, cases=tests, robot=robot, effects=spec, seed=TEST_NOISE_SEED)
+    return sim.evaluate_cases(Population.from_sexprs([program])).survival_s[0].round(1).tolist()
+
+
+def transfer_task(t: dict) -> dict:
+    """Evolve one GP run in the nominal or the corrected simulator; test its best in the reality."""
+    from gprobot.config import GPConfig, RobotConfig
+    from gprobot.evolve import run
+    from gprobot.sim.simulator import Simulator
+    with tempfile.TemporaryDirectory() as tmp:
+        spec = "none"
+        if t["label"] == "corrected":
+            f = Path(tmp) / "learned.npz"
+            f.write_bytes(base64.b64decode(t["learned_npz_b64"]))
+            spec = ";".join(s for s in (t["base"], f"learned:file={f}") if s and s != "none")
+        robot = RobotConfig(time_limit_s=t["time_limit_s"])
+        sim = Simulator("corridor", cases=3, robot=robot, effects=spec, seed=int(t["seed"]))
+        res = run(GPConfig(population=t["population"], generations=t["generations"]), sim, seed=int(t["seed"]))
+        surv = _reality_survivals(t["generator"], t["spec"], res.best_program, t["test_runs"], t["time_limit_s"])
+    T = t["time_limit_s"]
+    return {"label": t["label"], "seed": t["seed"], "case": t["case"], "best": res.best_program,
+            "test_survival_s": surv, "survived": int(sum(s >= T - 0.05 for s in surv))}
+
+
+def score(results: list[dict], transfers: list[dict]) -> dict:
+    def red(lv, key):
+        v = lv.get(key) or {}
+        return v.get("reduction")
+    out = {"cases": []}
+    for i, r in enumerate(results):
+        lrn = r["learned"]
+        row = {"case": i, "generator": r["generator"], "kind": r["kind"], "spec": r["spec"], "verdict": r["verdict"],
+               "named": r["named"], "learned_used": bool(lrn.get("used"))}
+        lib = r["library_closure"]
+        row["library"] = {k: red(lib, k) for k in ("survival_gap_s", "fitness_gap", "sonar_mean_abs_m",
+                                                   "path_distance_m")}
+        row["library"]["rank_correlation"] = (lib.get("rank_correlation") or {}).get("after")
+        row["before"] = {k: (lib.get(k) or {}).get("before") for k in ("survival_gap_s", "fitness_gap",
+                                                                       "sonar_mean_abs_m", "path_distance_m",
+                                                                       "rank_correlation")}
+        if lrn.get("used"):
+            lv = lrn["closure_heldout"]
+            row["learned"] = {k: red(lv, k) for k in ("survival_gap_s", "fitness_gap", "sonar_mean_abs_m",
+                                                      "sonar_share_off_5cm", "path_distance_m",
+                                                      "motion_rms_along_m", "motion_rms_lateral_m",
+                                                      "motion_rms_heading_rad")}
+            row["learned"]["rank_correlation"] = (lv.get("rank_correlation") or {}).get("after")
+            row["after_learned"] = {k: (lv.get(k) or {}).get("after") for k in ("survival_gap_s", "fitness_gap",
+                                                                                "sonar_mean_abs_m")}
+            row["prediction"] = lrn["prediction_heldout"]
+            draws = (lrn.get("behaviour_heldout") or {}).get("after_mean_over_draws") or {}
+            row["learned_draw_spread_survival_s"] = draws.get("draw_spread_survival_s")
+            row["base"] = lrn.get("base")
+        out["cases"].append(row)
+    outside = [c for c in out["cases"] if c["kind"] == "outside"]
+    used = [c for c in outside if c["learned_used"]]
+    out["outside_n"] = len(outside)
+    out["outside_learned_used"] = len(used)
+
+    def pooled(key):
+        b = sum((results[c["case"]]["library_closure"].get(key) or {}).get("before") or 0.0 for c in used)
+        a = sum((results[c["case"]]["learned"]["closure_heldout"].get(key) or {}).get("after") or 0.0 for c in used)
+        return None if b <= 1e-12 else 1.0 - a / b
+    out["pooled_gap_closed_learned"] = {k: pooled(k) for k in ("survival_gap_s", "fitness_gap", "sonar_mean_abs_m")}
+    material = [c for c in used if (c["before"]["survival_gap_s"] or 0.0) > 1.0]
+    out["cases_with_survival_gap_over_1s"] = len(material)
+    out["median_closed_material"] = {k: (None if not material else float(np.median(
+        [c["learned"][k] for c in material if c["learned"][k] is not None]))) for k in ("survival_gap_s", "fitness_gap")}
+    lib = [c for c in out["cases"] if c["kind"] == "library"]
+    out["library_cases"] = [{"spec": c["spec"], "verdict": c["verdict"], "named": c["named"],
+                             "learned_used": c["learned_used"]} for c in lib]
+    out["learned_over_identified_library"] = sum(1 for c in lib if c["learned_used"] and c["verdict"] == "identified")
+    r2 = {}
+    for who in ("nominal", "library", "learned"):
+        for k in ("r2_next_world_dx", "r2_next_world_dy", "r2_next_pose_heading", "r2_next_pose_x_along",
+                  "r2_next_pose_y_lateral", "r2_readings"):
+            vals = [c["prediction"][who][k] for c in used if c["prediction"][who].get(k) is not None]
+            r2[f"{who}.{k}"] = None if not vals else float(np.median(vals))
+    out["r2_median_heldout"] = r2
+    if transfers:
+        from scipy import stats
+        tr = {}
+        for tt in transfers:
+            tr.setdefault(tt["case"], {}).setdefault(tt["label"], []).append(tt)
+        rows = []
+        for ci, lab in sorted(tr.items()):
+            nom, cor = lab.get("nominal", []), lab.get("corrected", [])
+            sn = [s for x in nom for s in x["test_survival_s"]]
+            sc = [s for x in cor for s in x["test_survival_s"]]
+            p = None
+            if sn and sc and (np.ptp(sn + sc) > 0):
+                p = float(stats.mannwhitneyu(sc, sn, alternative="greater").pvalue)
+            rows.append({"case": ci, "spec": results[ci]["spec"], "generator": results[ci]["generator"],
+                         "nominal_survived": [x["survived"] for x in nom],
+                         "corrected_survived": [x["survived"] for x in cor],
+                         "nominal_mean_survival_s": float(np.mean(sn)) if sn else None,
+                         "corrected_mean_survival_s": float(np.mean(sc)) if sc else None,
+                         "mann_whitney_p_corrected_greater": p})
+        out["transfer"] = rows
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="CI smoke: 3 cases, short runs (*_quick files)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--time-limit", type=float, default=None, help="seconds per logged run (default 120; quick 40)")
+    ap.add_argument("--runs", type=int, default=2, help="runs per controller and case (4 controllers)")
+    ap.add_argument("--population", type=int, default=None, help="transfer GP population (default 30; quick 10)")
+    ap.add_argument("--generations", type=int, default=None, help="transfer GP generations (default 8; quick 2)")
+    ap.add_argument("--transfer-seeds", type=int, default=None, help="GP runs per simulator (default 2; quick 1)")
+    ap.add_argument("--no-transfer", action="store_true", help="skip the evolve-and-transfer test")
+    ap.add_argument("--out", default=str(ROOT / "docs" / "learned"))
+    ap.add_argument("--workers", type=int, default=None, help="local Dask workers (default: one per core; 1: inline)")
+    ap.add_argument("--scheduler", default=None, metavar="ADDRESS", help="an existing Dask cluster (docs/cluster.md)")
+    ap.add_argument("--cache", default=None, metavar="DIR",
+                    help="one file per finished task (default runs/learned_validation[_quick]_cache)")
+    a = ap.parse_args(argv)
+    if a.workers is not None and a.workers < 1:
+        ap.error(f"--workers must be at least 1, got {a.workers}")
+    from gprobot import runner
+    q = a.quick
+    T = a.time_limit or (40.0 if q else 120.0)
+    suffix = "_quick" if q else ""
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cache = Path(a.cache) if a.cache else ROOT / "runs" / f"learned_validation{suffix}_cache"
+    scheduler = a.scheduler or (runner.INLINE if a.workers == 1 else None)
+    t0 = time.perf_counter()
+    cs = cases(q)
+    tasks = [{**c, "case": i, "seed": a.seed * 1000 + i, "runs": a.runs, "time_limit_s": T} for i, c in enumerate(cs)]
+    results = runner.run_tasks(case_task, tasks, cache=cache / "cases", desc="learned validation cases", unit="case",
+                               scheduler=scheduler, workers=a.workers, threads=1)
+    transfers = []
+    if not a.no_transfer:
+        pop, gens = a.population or (10 if q else 30), a.generations or (2 if q else 8)
+        seeds = range(a.seed + 1, a.seed + 1 + (a.transfer_seeds or (1 if q else 2)))
+        ttasks = []
+        for i, r in enumerate(results):
+            if r["kind"] != "outside" or not r["learned"].get("used") or not r["learned_npz_b64"]:
+                continue
+            for label in ("nominal", "corrected"):
+                for s in seeds:
+                    ttasks.append({"case": i, "label": label, "seed": int(s), "generator": r["generator"],
+                                   "spec": r["spec"], "base": r["learned"].get("base", "none"),
+                                   "learned_npz_b64": r["learned_npz_b64"] if label == "corrected" else None,
+                                   "population": pop, "generations": gens, "test_runs": 10, "time_limit_s": T})
+        transfers = runner.run_tasks(transfer_task, ttasks, cache=cache / "transfer", desc="transfer GP runs",
+                                     unit="run", scheduler=scheduler, workers=a.workers, threads=1)
+    sc = score(results, transfers)
+    sc["settings"] = {"quick": q, "seed": a.seed, "time_limit_s": T, "runs_per_controller": a.runs,
+                      "controllers": PROGS, "transfer": None if a.no_transfer else
+                      {"population": a.population or (10 if q else 30), "generations": a.generations or (2 if q else 8),
+                       "seeds": a.transfer_seeds or (1 if q else 2), "test_runs": 10}}
+    sc["elapsed_s"] = time.perf_counter() - t0
+    slim = [{k: v for k, v in r.items() if k != "learned_npz_b64"} for r in results]
+    (out / f"learned_validation{suffix}.json").write_text(
+        json.dumps({"score": sc, "cases": slim, "transfer_runs": transfers}, indent=1, default=float) + "\n")
+    for c in sc["cases"]:
+        print(c["generator"], c["kind"], c["spec"], c["verdict"], "learned" if c["learned_used"] else "library",
+              json.dumps(c.get("learned", c["library"])))
+    for k in ("outside_n", "outside_learned_used", "pooled_gap_closed_learned", "median_closed_material",
+              "learned_over_identified_library", "r2_median_heldout"):
+        print(f"{k}: {json.dumps(sc.get(k))}")
+    for t in sc.get("transfer", []):
+        print("transfer:", t["generator"], t["spec"], "nominal", t["nominal_survived"], "corrected",
+              t["corrected_survived"], "p", t["mann_whitney_p_corrected_greater"])
+    print(f"elapsed {sc['elapsed_s']:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,229 @@
+"""The learned effect (issue 14): its file, its kernel pieces, its fit from logs, the fallback."""
+import json
+
+import numpy as np
+import pytest
+
+from gprobot import evolve
+from gprobot.config import RobotConfig
+from gprobot.errors import UsageError
+from gprobot.gap import diagnosis, learn, replay
+from gprobot.sim import effects as fx_mod
+from gprobot.sim import kernel
+from gprobot.sim import learned as L
+from gprobot.sim.simulator import Simulator
+
+SHORT = RobotConfig(time_limit_s=30.0)
+PROG = "(IFLTE FR FL TL TR)"
+PROGS = ["(IFLTE FR FL TL TR)", "(IFLTE FL EDG TR (IFLTE FR EDG TL RHALT))"]
+MAXR = RobotConfig().sonar_limit_m
+
+
+def _tables(edit=None, motion=None):
+    """Identity tables (every reading its own simulated one, no residual motion), then ``edit``."""
+    t = learn._header_tables(24, MAXR)
+    ns, nr, ni, nn = learn._dims(t)
+    nq = t["n_quantiles"]
+    sens = np.zeros((ns * nr * ni * nn, L.cell_stride(nq)))
+    sens[:, 0] = 1.0
+    sens[:, L.N_MODES + nq:L.N_MODES + 2 * nq] = MAXR          # (and every cell per ping: last slot 0)
+    if edit is not None:
+        edit(sens.reshape(ns, nr * ni * nn, L.cell_stride(nq)), nq)
+    t["sensing"] = sens.ravel()
+    n_mot = L.N_CMD * L.N_CMD * (len(t["in_force_edges"]) + 1)
+    t["motion"] = np.zeros(n_mot * 3) if motion is None else np.tile(np.asarray(motion, float), n_mot)
+    return t
+
+
+def _file(tmp_path, name="l.npz", **kw):
+    return L.save(tmp_path / name, _tables(**kw), {"test": True})
+
+
+def test_file_round_trip_and_bad_files(tmp_path):
+    t = _tables()
+    p = L.save(tmp_path / "a.npz", t, {"why": "test"})
+    back, meta = L.load(p)
+    assert meta == {"why": "test"}
+    assert np.array_equal(L.pack_tail(back), L.pack_tail(t))
+    with pytest.raises(UsageError, match="not found"):
+        L.load(tmp_path / "missing.npz")
+    (tmp_path / "junk.npz").write_text("not a zip")
+    with pytest.raises(UsageError, match="not a learned effect file"):
+        L.load(tmp_path / "junk.npz")
+    np.savez(tmp_path / "other.npz", __doc__=np.array(json.dumps({"format": "something else"})))
+    with pytest.raises(UsageError, match="not a gprobot-learned"):
+        L.load(tmp_path / "other.npz")
+
+
+def test_spec_both_forms_round_trip_and_bad_file(tmp_path):
+    p = _file(tmp_path)
+    a = fx_mod.parse_spec(f"learned:{p}")
+    b = fx_mod.parse_spec(f"learned:file={p}")
+    assert a == b and fx_mod.parse_spec(fx_mod.format_spec(a)) == a
+    both = fx_mod.parse_spec(f"latency:latency_s=0.3;learned:{p}")
+    v = fx_mod.pack(both)
+    assert v.shape[0] > fx_mod.N_PARAMS and L.on(v) and v[fx_mod.LATENCY] == 0.3
+    with pytest.raises(UsageError, match="not found"):
+        fx_mod.parse_spec(f"learned:{tmp_path / 'nope.npz'}")
+    with pytest.raises(UsageError, match="needs a file"):
+        fx_mod.parse_spec("learned:")
+
+
+def test_off_the_vector_and_the_simulator_are_unchanged(tmp_path):
+    assert fx_mod.pack(()).shape == (fx_mod.N_PARAMS,) and not L.on(fx_mod.pack(()))
+    lib = fx_mod.parse_spec("specular:critical_deg=20;noise:sigma_m=0.02;latency:latency_s=0.3")
+    assert fx_mod.pack(lib).shape == (fx_mod.N_PARAMS,)
+    # identity tables: the learned pieces run, and change nothing, bit for bit
+    spec = f"noise:sigma_m=0.02;learned:{_file(tmp_path)}"
+    plain = Simulator("corridor", 2, robot=SHORT, effects="noise:sigma_m=0.02", seed=3, memo=False)
+    ident = Simulator("corridor", 2, robot=SHORT, effects=spec, seed=3)
+    for c in range(2):
+        a, b = plain.trajectory(PROG, c), ident.trajectory(PROG, c)
+        assert np.array_equal(a.sonar, b.sonar) and np.array_equal(a.pose, b.pose)
+
+
+def test_sources_in_the_kernel(tmp_path):
+    def dead(s, nq):               # sonar 12 (index 11): always the absolute value 1.5 m
+        s[11, :, :L.N_MODES] = [0, 0, 0, 0, 0, 1, 0]
+        s[11, :, L.N_MODES + nq:L.N_MODES + 2 * nq] = 1.5
+
+    def xtalk(s, nq):              # every sonar reads its i+1 neighbour's simulated reading
+        s[:, :, :L.N_MODES] = [0, 0, 1, 0, 0, 0, 0]
+    nominal = Simulator("corridor", 1, robot=SHORT).trajectory(PROG, 0)
+    d = Simulator("corridor", 1, robot=SHORT, effects=f"learned:{_file(tmp_path, 'd.npz', edit=dead)}")
+    td = d.trajectory(PROG, 0)
+    assert np.all(td.sonar[:, 11] == 1.5)
+    assert np.array_equal(np.delete(td.sonar, 11, 1)[:50], np.delete(nominal.sonar, 11, 1)[:50])
+    x = Simulator("corridor", 1, robot=SHORT, effects=f"learned:{_file(tmp_path, 'x.npz', edit=xtalk)}")
+    rays = kernel.ray_table(x.bearings, x.rp, x.fx)
+    for pose in nominal.pose[:40:7]:
+        got, want, scratch = np.empty(24), np.empty(24), np.empty(24)
+        kernel.sense(x.world.arrays, *pose, rays, x.rp, x.fx, 0, 0, 5, got, scratch)
+        kernel.sense(x.world.arrays, *pose, rays, x.rp, fx_mod.pack(()), 0, 0, 5, want, scratch)
+        assert np.array_equal(got, np.roll(want, -1))
+
+
+def test_motion_piece_moves_by_the_table(tmp_path):
+    # +1 mm along the heading every period, nothing else: the path is 1 mm/period longer
+    nominal = Simulator("corridor", 1, robot=SHORT).trajectory("TL", 0)
+    m = Simulator("corridor", 1, robot=SHORT, effects=f"learned:{_file(tmp_path, motion=(0.001, 0.0, 0.0))}")
+    t = m.trajectory("TL", 0)
+    k = min(len(t.pose), len(nominal.pose)) - 1
+    step = np.hypot(*np.diff(t.pose[:k + 1, :2], axis=0).T)
+    step0 = np.hypot(*np.diff(nominal.pose[:k + 1, :2], axis=0).T)
+    assert np.allclose(step - step0, 0.001, atol=2e-5)
+    assert np.allclose(t.pose[:k + 1, 2], nominal.pose[:k + 1, 2])
+    # the emulator's robot (SimRobot, stepped period by period) carries it alike
+    from gprobot.sim.robot import SimRobot
+    r = SimRobot("corridor", robot=SHORT, effects=m.effects)
+    r.reset(t.pose[0])
+    for q in range(20):
+        r.sonar()
+        r.step(float(t.cmd[q, 0]), float(t.cmd[q, 1]))
+    assert np.allclose(r.pose, t.pose[20], atol=1e-12)
+
+
+def test_memo_and_threads_change_nothing(tmp_path):
+    def noisy(s, nq):              # a real distribution: draws from the hash
+        s[:, :, :L.N_MODES] = [0.6, 0.1, 0.1, 0.05, 0.0, 0.05, 0.1]
+        s[:, :, L.N_MODES:L.N_MODES + nq] = np.linspace(-0.05, 0.05, nq)
+        s[:, :, L.N_MODES + nq:L.N_MODES + 2 * nq] = np.linspace(1.0, 5.0, nq)
+        s[:, :, L.N_MODES + 2 * nq:-1] = np.linspace(0.3, 1.0, nq)
+        s[::2, :, -1] = 1.0          # half the sonars draw from the frozen field
+    spec = f"learned:{_file(tmp_path, edit=noisy, motion=(0.0005, -0.0002, 0.001))}"
+    pop = evolve.ramped_half_and_half(evolve.make_rng(3), 40, 2, 5)
+    a = Simulator("corridor", 2, robot=SHORT, effects=spec, seed=4, memo=False).evaluate_cases(pop)
+    b = Simulator("corridor", 2, robot=SHORT, effects=spec, seed=4, memo=True).evaluate_cases(pop)
+    c = Simulator("corridor", 2, robot=SHORT, effects=spec, seed=4, memo=False, threads=1).evaluate_cases(pop)
+    for x in (b, c):
+        assert np.array_equal(a.survival_s, x.survival_s) and np.array_equal(a.raw_case, x.raw_case)
+    other = Simulator("corridor", 2, robot=SHORT, effects=spec, seed=5, memo=False).evaluate_cases(pop)
+    assert not np.array_equal(a.raw_case, other.raw_case)      # the draws are keyed by the seed
+
+
+@pytest.fixture(scope="module")
+def dead_logs(tmp_path_factory):
+    from gprobot.foreign import generate
+    d = tmp_path_factory.mktemp("dead") / "logs"
+    generate(PROGS, "dead_sonar:index=12,stuck_m=0;crosstalk:p=0.4", 2, d, seed=3, time_limit_s=30.0)
+    return d
+
+
+def test_fit_reads_the_dead_sonar_and_the_crosstalk_from_training_runs(dead_logs):
+    ls = replay.load_logs([dead_logs])
+    train, held, _ = diagnosis.split_runs(ls)
+    tables, info = learn.fit(ls, train, (), parts=("sensing",), pose_sigma=(0.005, 0.0087))
+    assert info["train_logs"] == [ls.names[j] for j in train] and tables["motion"] is None
+    sh = info["sensing"]["source_share"]
+    assert sh["sonar-1"] + sh["sonar+1"] > 0.05                # cross-talk: neighbours' echoes
+    nq = learn.N_QUANTILES
+    _, nr, ni, nn = learn._dims(tables)
+    cells = tables["sensing"].reshape(24, nr, ni * nn, L.cell_stride(nq))
+    # the dead sonar: an absolute "no echo" where the simulator gives an echo (but in the
+    # cells too sparse for it alone, which back off to every sonar's) ...
+    dead = cells[11, :-1, :, L.MODE_ABS] > 0.99
+    assert dead[:3].all()                 # the ranges below 1.3 m, which these short runs cover well
+    assert np.all(cells[11, :-1, :, L.N_MODES + nq:L.N_MODES + 2 * nq][dead] >= MAXR - 1e-6)
+    assert np.all(cells[:11, :-1, :, L.MODE_ABS].mean(axis=(1, 2)) < 0.2)          # ... the others not
+    fx1 = np.concatenate([fx_mod.pack(()), L.pack_tail(tables)])
+    hrows = ls.rows(held)
+    assert np.mean(learn.expected_readings(ls, fx1, hrows)[:, 11] >= MAXR - 0.01) > 0.95   # held out too
+    q0 = learn.prediction_quality(ls, held, fx_mod.pack(()))
+    q1 = learn.prediction_quality(ls, held, fx1)
+    assert q1["r2_readings"] > q0["r2_readings"] + 0.2         # held out: better readings
+    assert q1["r2_next_world_dx"] == q0["r2_next_world_dx"]   # no motion learned, none changed
+
+
+def test_fit_motion_recovers_a_speed_scale(tmp_path):
+    from gprobot.gap import recorder
+    d = tmp_path / "logs"
+    recorder.record(PROGS, fx_mod.parse_spec("speed:scale=0.9"), 2, d, seed=1, time_limit_s=30.0)
+    ls = replay.load_logs([d])
+    train, held, _ = diagnosis.split_runs(ls)
+    tables, info = learn.fit(ls, train, (), parts=("motion",))
+    along = tables["motion"].reshape(-1, 3)[:, 0]
+    kept = along[along != 0.0]
+    assert len(kept) and np.allclose(kept, -0.001, atol=2e-4)   # 10 % of 0.1 m/s over 0.1 s
+    assert info["motion"]["cells_by_level"]["all"] > 0           # unseen command histories back off
+    fx1 = np.concatenate([fx_mod.pack(()), L.pack_tail(tables)])
+    r0 = learn.motion_residual(ls, fx_mod.pack(()))
+    r1 = learn.motion_residual(ls, fx1)
+    h = np.isin(ls.log_of, held) & np.isfinite(r0[:, 0])
+    # held out (another controller, other command histories): the bias is gone, the tracker noise stays
+    assert abs(r0[h, 0].mean()) > 0.008 and abs(r1[h, 0].mean()) < 0.2 * abs(r0[h, 0].mean())
+
+
+def test_diagnose_falls_back_to_the_learned_effect_and_commands_take_it(dead_logs, tmp_path, capsys):
+    from gprobot.cli import main
+    out = tmp_path / "learned.npz"
+    assert main(["diagnose", str(dead_logs), "--json", "--learned-out", str(out)]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["verdict"] == "unexplained" and doc["model_used"] == "learned"
+    lrn = doc["learned"]
+    assert lrn["used"] and lrn["parts_learned"] == ["sensing"] and out.is_file()
+    assert lrn["file"] == str(out.resolve()) and lrn["spec"].endswith(f"learned:file={out.resolve()}")
+    lv = lrn["closure_heldout"]
+    for k in ("sonar_mean_abs_m", "motion_rms_heading_rad", "survival_gap_s", "fitness_gap", "path_distance_m",
+              "rank_correlation"):
+        assert k in lv and k in lrn["library_closure_heldout"]
+    assert lv["sonar_mean_abs_m"]["after"] < 0.5 * lv["sonar_mean_abs_m"]["before"]
+    assert set(lrn["prediction_heldout"]) == {"nominal", "library", "learned"}
+    # the same file in the other commands, through the one parse/pack path
+    spec = f"learned:{out}"
+    assert main(["eval", PROG, "--effects", spec, "--json"]) == 0
+    assert spec.split(":", 1)[1] in json.loads(capsys.readouterr().out)["effects"]
+    assert main(["evolve", "--population", "8", "--generations", "1", "--effects", spec, "--out",
+                 str(tmp_path / "run")]) == 0
+    assert main(["record", PROG, "--effects", spec, "--runs", "1", "--time-limit", "5", "--log",
+                 str(tmp_path / "rec")]) == 0
+    assert main(["sample", "-n", "6", "--effects", spec, "--no-progress"]) == 0
+    capsys.readouterr()
+
+
+def test_an_identified_library_effect_wins(tmp_path):
+    from gprobot.gap import recorder
+    d = tmp_path / "logs"
+    recorder.record(PROGS, fx_mod.parse_spec("specular:critical_deg=25"), 2, d, seed=2, time_limit_s=30.0)
+    doc = diagnosis.diagnose([d], learned_out=tmp_path / "l.npz").doc
+    assert doc["verdict"] == "identified" and doc["effects"][0]["name"] == "specular"
+    assert doc["model_used"] == "library" and not doc["learned"]["used"] and not (tmp_path / "l.npz").exists()
