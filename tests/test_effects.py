@@ -99,12 +99,12 @@ def test_an_effect_missing_a_piece_is_refused_at_registration(over, why):
 def test_memoryless_and_stripping_follow_the_flags():
     # what the kernel once listed by hand: noise, cross-talk, ring timing, latency,
     # acceleration limits and battery decay keep state or draw numbers; the rest do not
-    with_memory = {"noise", "crosstalk", "ring", "latency", "accel", "sonar_lag", "side_lobe"}
+    with_memory = {"noise", "crosstalk", "ring", "latency", "accel", "sonar_lag", "side_lobe", "absorption"}
     for name, cls in effects.EFFECTS.items():
         fx = effects.pack((cls(),))
         assert effects.memoryless(fx) == (name not in with_memory) == bool(kernel.memoryless(fx)), name
         assert np.array_equal(effects.strip_stochastic(fx), effects.NOMINAL) == \
-            (name in ("noise", "crosstalk", "side_lobe"))
+            (name in ("noise", "crosstalk", "side_lobe", "absorption"))
     decaying = effects.pack(effects.parse_spec("speed:scale=1,decay_per_min=0.05"))
     assert not effects.memoryless(decaying) and not kernel.memoryless(decaying)
     # a longer vector (an extension riding at its end) is read by slot, untouched
@@ -112,7 +112,7 @@ def test_memoryless_and_stripping_follow_the_flags():
     assert not kernel.memoryless(fx) and effects.strip_stochastic(fx)[-2:].tolist() == [7.0, 8.0]
 
 
-OUTSIDE = {"crosstalk", "dead_sonar", "side_lobe"}
+OUTSIDE = {"crosstalk", "dead_sonar", "side_lobe", "absorption"}
 
 
 def test_the_out_of_library_effects_are_left_out_of_the_library():
@@ -127,6 +127,7 @@ def test_the_out_of_library_effects_are_left_out_of_the_library():
     ("sonar_lag:mask=6710886", "sonar"),
     ("dead_sonar:sonar=7", "sonar"),
     ("side_lobe:angle_deg=35,p=0.5", "sonar"),
+    ("absorption:p=0.9,parity=0", "sonar"),
     ("latency:latency_s=0.5", "pose"), ("turn_gain:gain=0.7", "pose"), ("speed:scale=0.7", "pose"),
     ("accel:rot_rps2=0.5", "pose"), ("odometry:distance=0.1,heading=0.1", "odometry")])
 def test_each_effect_changes_what_it_models(spec, changes):
@@ -205,3 +206,36 @@ def test_side_lobes_only_shorten_readings_at_the_given_rate():
     d = np.array(d)
     assert (d <= 1e-12).all()                         # a side-lobe echo is never later
     assert 0.1 < (d < -1e-9).mean() < 0.5             # at most p of the pings, where a wall lies there
+
+
+def test_absorbing_walls_only_lose_echoes_and_only_on_their_segments():
+    from gprobot.sim import pieces
+    from gprobot.sim.raycast import incidence_rad
+    from gprobot.sim.robot import SimRobot
+    nominal, absorbed = SimRobot("corridor"), SimRobot("corridor", effects="absorption:p=0.9,parity=0")
+    longer = 0
+    for k in range(100):
+        d = absorbed.sonar() - nominal.sonar()
+        assert (d >= -1e-12).all()                     # a lost echo reads longer, never shorter
+        longer += int((d > 1e-9).sum())
+        nominal.step(0.7, 0.1)
+        absorbed.step(0.7, 0.1)
+    assert longer > 0
+    world = nominal.world.arrays
+    fx = effects.pack(effects.parse_spec("absorption:p=0.9,parity=1"))
+    for seg in (0, 1):
+        ex, ey = world.segments[seg, 2] - world.segments[seg, 0], world.segments[seg, 3] - world.segments[seg, 1]
+        n = np.hypot(ex, ey)
+        rates = []
+        for a in np.radians([10.0, 45.0, 80.0]):       # rays at these incidences onto the wall
+            nx, ny = ey / n, -ex / n
+            dx, dy = -(np.cos(a) * nx) + np.sin(a) * ex / n, -(np.cos(a) * ny) + np.sin(a) * ey / n
+            inc = incidence_rad(world, seg, dx, dy)
+            lost = np.mean([pieces.absorption_ray(world, seg, dx, dy, fx, 3, 0, 0, key) for key in range(3000)])
+            rates.append(lost)
+            if seg % 2 == 1:                           # the absorbing parity: p x incidence / 90 deg
+                assert abs(lost - 0.9 * inc / (np.pi / 2)) < 0.04, (seg, np.degrees(inc), lost)
+        if seg % 2 == 0:
+            assert rates == [0.0, 0.0, 0.0]            # the other walls never absorb
+        else:
+            assert rates[0] < rates[1] < rates[2]      # growing with incidence

@@ -26,6 +26,7 @@ ALL_EFFECTS = (
     "noise:sigma_m=0.02;ring:period_s=0.7;latency:latency_s=0.2;accel:rot_rps2=2",
     "sonar_lag:mask=6710886",
     "sonar_lag:mask=6710886;ring:period_s=0.5;crosstalk:p=0.1",
+    "dead_sonar:sonar=7;side_lobe:angle_deg=30,p=0.3;absorption:p=0.6,parity=1",
 )
 
 

@@ -567,6 +567,31 @@ class SideLobe(Effect):
     p: float = 0.3
 
 
+@register
+@dataclass(frozen=True)
+class Absorption(Effect):
+    """Sound-absorbing material on some walls (the segments whose index has parity
+    ``parity``): an echo off them is lost with a probability that grows with the incidence
+    angle, ``p`` x incidence / 90 deg, per ray and ping.  NOT in the diagnosis library (an
+    out-of-library pseudo-reality).  Signature: readings longer than the geometry (lost
+    echoes) on some walls only, growing with incidence, random from ping to ping."""
+
+    name: ClassVar[str] = "absorption"
+    part: ClassVar[str] = "sensing"
+    in_library: ClassVar[bool] = False
+    ranges: ClassVar[dict] = {"p": (0.0, 1.0, ""), "parity": (0, 1, "")}
+    slots: ClassVar[dict] = {"p": ABSORB_P, "parity": ABSORB_PARITY}
+    stochastic: ClassVar[bool] = True
+    memory: ClassVar[tuple] = ()
+    odometry_only: ClassVar[bool] = False
+    commands_determine: ClassVar[bool] = True
+    grid: ClassVar[dict | None] = None        # out of the library: never fitted
+    blind: ClassVar[dict] = {"p": [(0.3, 0.9)], "parity": [(0, 1)]}
+    piece: ClassVar[str] = "absorption_ray"
+    p: float = 0.6
+    parity: int = 0
+
+
 # --- derived from the classes ------------------------------------------------
 N_PARAMS = 1 + max(i for c in EFFECTS.values() for i in c.slots.values())
 if sorted(i for c in EFFECTS.values() for i in c.slots.values()) != list(range(N_PARAMS)):

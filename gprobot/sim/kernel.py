@@ -43,13 +43,15 @@ hash_normal = pieces.hash_normal       # noqa: F401
 
 # --- sensing --------------------------------------------------------------
 @numba.njit(cache=True, nogil=True)
-def ray_effects(world, px, py, dx, dy, t, seg, max_t, fx):
-    """The ray effects on a first hit (t, seg): blind zone, then specular loss / multipath
-    (``pieces.blind_ray``, ``pieces.specular_ray``).
+def ray_effects(world, px, py, dx, dy, t, seg, max_t, fx, seed=0, case_key=0, step=0, key=0):
+    """The ray effects on a first hit (t, seg): blind zone, absorption, then specular loss /
+    multipath (``pieces.blind_ray``, ``pieces.absorption_ray``, ``pieces.specular_ray``);
+    (seed, case_key, step, key) key the random ones (key: the ray of a sonar).
 
     Returns the range the transducer reports for this ray (``max_t`` = no echo).
     """
-    if seg < 0 or pieces.blind_ray(t, fx):
+    if seg < 0 or pieces.blind_ray(t, fx) or pieces.absorption_ray(world, seg, dx, dy, fx, seed, case_key,
+                                                                      step, key):
         return max_t
     return pieces.specular_ray(world, px, py, dx, dy, t, seg, max_t, fx)
 
@@ -126,7 +128,7 @@ def sense(world, x, y, th, rays, rp, fx, seed, case_key, step, readings, scratch
             # than calling through ray_range); the effects run only when switched on
             r, seg = cast_ray(world, px, py, dx, dy, max_tr)
             if effects_on:
-                r = ray_effects(world, px, py, dx, dy, r, seg, max_tr, fx)
+                r = ray_effects(world, px, py, dx, dy, r, seg, max_tr, fx, seed, case_key, step, 64 * i + j)
             if r < best:
                 best = r
         best = pieces.side_lobe_reading(world, px, py, ux, uy, best, max_tr, fx, seed, case_key, step, i)

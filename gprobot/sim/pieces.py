@@ -44,6 +44,8 @@ _LAG = fx_.SONAR_LAG
 _DEAD = fx_.DEAD_SONAR
 _SIDE_DEG = fx_.SIDE_LOBE_DEG
 _SIDE_P = fx_.SIDE_LOBE_P
+_ABSORB_P = fx_.ABSORB_P
+_ABSORB_PARITY = fx_.ABSORB_PARITY
 
 
 # --- counter-based random numbers -----------------------------------------
@@ -106,9 +108,20 @@ def specular_ray(world, px, py, dx, dy, t, seg, max_t, fx):
 
 
 @numba.njit(cache=True, nogil=True)
+def absorption_ray(world, seg, dx, dy, fx, seed, case_key, step, key):
+    """Absorption: True when the echo of ray ``key`` off wall ``seg`` (absorbing when its index
+    has the slot's parity) is lost, with probability p x incidence / 90 deg."""
+    p = fx[_ABSORB_P]
+    if p <= 0.0 or seg % 2 != int(fx[_ABSORB_PARITY]):
+        return False
+    return hash_uniform(seed, case_key, step, key, 13) < p * incidence_rad(world, seg, dx, dy) / (0.5 * math.pi)
+
+
+@numba.njit(cache=True, nogil=True)
 def ray_pieces_on(fx):
-    """Whether any per-ray piece (blind zone, specular loss) is on: the fast path skips them."""
-    return fx[_BLIND] > 0.0 or fx[_SPEC_ANGLE] < 0.5 * math.pi
+    """Whether any per-ray piece (blind zone, specular loss, absorption) is on: the fast
+    path skips them."""
+    return fx[_BLIND] > 0.0 or fx[_SPEC_ANGLE] < 0.5 * math.pi or fx[_ABSORB_P] > 0.0
 
 
 @numba.njit(cache=True, nogil=True)
