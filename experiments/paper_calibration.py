@@ -8,7 +8,7 @@ width, sonar origin or exact corridor.  This script measures those counts across
 * rays per sonar (``--rays``, default 1 3 5 9; 1 = the axis only, so the half-angle is moot),
 * beam half-angle (``--half-deg``, default 7.5 15 25),
 * sonar origin (``--origins``: readings from the robot's centre or from the transducer),
-* geometry (``--envs``: ``corridor`` and the readings ``corridor_narrow``, ``corridor_angled``,
+* geometry (``--envs``: ``corridor`` and the readings ``corridor_narrow``, ``corridor_wide``, ``corridor_angled``,
   ``corridor_door``, ``corridor_walls`` in ``envs/``).
 
 Stages, each a set of independent tasks on Dask (``gprobot.runner``), cached one JSON file per task
@@ -42,7 +42,7 @@ import _common as C  # noqa: E402
 RAYS = (1, 3, 5, 9)
 HALF_DEG = (7.5, 15.0, 25.0)
 ORIGINS = ("centre", "transducer")
-ENVS = ("corridor", "corridor_narrow", "corridor_angled", "corridor_door", "corridor_walls")
+ENVS = ("corridor", "corridor_narrow", "corridor_wide", "corridor_angled", "corridor_door", "corridor_walls")
 CASES = (1, 2, 3)
 PAPER_FIG7 = {1: 2, 2: 6, 3: 8}              # paper 4.2, of 20 runs each
 PAPER_SAMPLE = {"first": (0, 3750), "all": (1, 75000)}   # paper 4.4
@@ -259,15 +259,19 @@ def aggregate(screen: dict, sampled: list, gps: list, seeds: int) -> dict:
         g_by.setdefault(label(r["task"]), []).append(r)
     for lab, rs in g_by.items():
         row = rows.setdefault(lab, {"config": _config_of(rs[0]["task"])})
+        three = three_case_check(rs)
         f7 = {}
         for k in CASES:
             rk = [r for r in rs if r["task"]["cases"] == k]
             if not rk:
                 continue
             m = len(rk)
+            in3 = [three[r["best_program"]] for r in rk]
             f7[str(k)] = {"runs": m, "seeds": [r["task"]["seed"] for r in rk],
                           "strict": compare(sum(r["best"]["success_strict"] for r in rk), m, PAPER_FIG7[k], 20),
                           "success": compare(sum(r["best"]["success"] for r in rk), m, PAPER_FIG7[k], 20),
+                          "strict_in_3_cases": compare(sum(d["success_strict"] for d in in3), m, PAPER_FIG7[k], 20),
+                          "success_in_3_cases": compare(sum(d["success"] for d in in3), m, PAPER_FIG7[k], 20),
                           "best_raw": [r["best"]["raw"] for r in rk],
                           "best_programs": [r["best_program"] for r in rk],
                           "cpu_s": sum(r["cpu_s"] for r in rk)}
@@ -280,6 +284,16 @@ def aggregate(screen: dict, sampled: list, gps: list, seeds: int) -> dict:
             "success_definitions": {"success": "survived 300 s in every case (spec; the paper's words)",
                                     "strict": f"success and R_s <= {C.CIRCLING_RS} in every case (not circling)"},
             "rows": rows}
+
+
+def three_case_check(rs: list) -> dict[str, dict]:
+    """Each best-of-run program in the first three start poses of its configuration (the paper
+    presents its simulation results for 3 fitness cases; a 1- or 2-case run's best may fail there)."""
+    from gprobot.sim.simulator import Simulator
+    t = rs[0]["task"]
+    robot, sonar, env = sim_settings(_config_of(t), t["time_limit_s"])
+    sim = Simulator(env, cases=3, robot=robot, sonar=sonar, fitness="sqrt", threads=1)
+    return {q: C.describe_program(sim, q) for q in {r["best_program"] for r in rs}}
 
 
 def verdict(row: dict) -> dict:
@@ -306,20 +320,21 @@ def _count(s: dict) -> str:
 def tables(doc: dict) -> str:
     rows = doc["rows"]
     out = ["| configuration | 3,750: survived | 3,750: strict | mean survival s | 75,000: survived | 75,000: strict | "
-           "Fig. 7 strict 1 / 2 / 3 cases | Fig. 7 survived 1 / 2 / 3 | all inside (strict) |",
-           "|---|---|---|---|---|---|---|---|---|"]
+           "Fig. 7 strict 1 / 2 / 3 cases | Fig. 7 survived 1 / 2 / 3 | Fig. 7 strict in 3 cases | all inside (strict) |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
     for lab in sorted(rows, key=lambda s: (rows[s]["config"]["env"], rows[s]["config"]["origin"],
                                            rows[s]["config"]["rays"], rows[s]["config"]["half_deg"] or 0)):
         r = rows[lab]
         sc, sa, f7 = r.get("screen"), r.get("sample"), r.get("fig7", {})
         f7s = " / ".join(_count(f7[str(k)]["strict"]) if str(k) in f7 else "-" for k in CASES) if f7 else "-"
         f7p = " / ".join(_count(f7[str(k)]["success"]) if str(k) in f7 else "-" for k in CASES) if f7 else "-"
+        f73 = " / ".join(_count(f7[str(k)]["strict_in_3_cases"]) if str(k) in f7 else "-" for k in CASES) if f7 else "-"
         v = r["verdict"]["strict"]
         out.append(f"| {lab} | {_count(sc['success']) if sc else '-'} | {_count(sc['strict']) if sc else '-'} | "
                    f"{sc['mean_survival_s']:.0f} | " if sc else f"| {lab} | - | - | - | ")
         part = "" if not sa or sa["complete"] else f" ({len(sa['seeds'])} seed(s) so far)"
         out[-1] += (f"{_count(sa['success']) + part if sa else '-'} | {_count(sa['strict']) + part if sa else '-'} | "
-                    f"{f7s} | {f7p} | "
+                    f"{f7s} | {f7p} | {f73} | "
                     f"{'yes' if v['all_inside'] and v['complete'] else ('so far' if v['all_inside'] else 'no')} |")
     out.append("")
     out.append("Paper: 0/3,750 and 1/75,000 random; Fig. 7 2, 6, 8 of 20. ✗: outside the paper's exact 95 % interval.")

@@ -141,3 +141,16 @@ def test_quick_screen_runs_caches_and_reaggregates(calib, tmp_path):
     again = json.loads((tmp_path / "paper_calibration_quick.json").read_text())
     assert again["rows"] == doc["rows"]
     assert "corridor/centre/r1" in (tmp_path / "paper_calibration_quick.md").read_text()
+
+
+def test_quick_fig7_counts_and_the_three_case_check(calib, tmp_path):
+    assert calib.main(["--quick", "--scheduler", "inline", "--out", str(tmp_path), "--rays", "1", "--envs",
+                       "corridor_walls", "--origins", "centre", "--stages", "fig7",
+                       "--fig7", "corridor_walls/centre/r1"]) == 0
+    doc = json.loads((tmp_path / "paper_calibration_quick.json").read_text())
+    f7 = doc["rows"]["corridor_walls/centre/r1"]["fig7"]
+    assert set(f7) == {"1", "2", "3"} and all(f7[k]["runs"] == 1 for k in f7)
+    # a 3-case run's best re-run in the same three start poses is counted the same
+    assert f7["3"]["strict_in_3_cases"]["k"] == f7["3"]["strict"]["k"]
+    assert f7["3"]["success_in_3_cases"]["k"] == f7["3"]["success"]["k"]
+    assert all(f7[k]["strict"]["paper_k"] == calib.PAPER_FIG7[int(k)] for k in f7)
