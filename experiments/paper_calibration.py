@@ -9,7 +9,8 @@ width, sonar origin or exact corridor.  This script measures those counts across
 * beam half-angle (``--half-deg``, default 7.5 15 25),
 * sonar origin (``--origins``: readings from the robot's centre or from the transducer),
 * geometry (``--envs``: ``corridor`` and the readings ``corridor_narrow``, ``corridor_wide``, ``corridor_angled``,
-  ``corridor_door``, ``corridor_walls`` in ``envs/``).
+  ``corridor_door``, ``corridor_walls`` in ``envs/``),
+* control period (``--periods``, seconds; default only gprobot's 0.1 s, a choice the paper does not make).
 
 Stages, each a set of independent tasks on Dask (``gprobot.runner``), cached one JSON file per task
 under ``--cache`` (a stopped call resumes; ``--no-run`` only aggregates the cache):
@@ -51,26 +52,40 @@ KEPT_PROGRAMS = 20                           # strict programs kept per sampling
 
 
 # --------------------------------------------------------------------------- configurations
-def configurations(rays=RAYS, halves=HALF_DEG, origins=ORIGINS, envs=ENVS) -> list[dict]:
-    """The grid of unknowns; one ray per sonar has no half-angle (the axis only)."""
+def configurations(rays=RAYS, halves=HALF_DEG, origins=ORIGINS, envs=ENVS, periods=(None,)) -> list[dict]:
+    """The grid of unknowns; one ray per sonar has no half-angle (the axis only).  A control period
+    of None (or gprobot's own 0.1 s) leaves the configuration's key as it was without the option."""
+    from gprobot.config import RobotConfig
     out = []
     for env in envs:
         for origin in origins:
             for r in rays:
                 for h in ([None] if r == 1 else halves):
-                    out.append({"env": env, "origin": origin, "rays": int(r),
-                                "half_deg": None if h is None else float(h)})
+                    for per in periods:
+                        c = {"env": env, "origin": origin, "rays": int(r), "half_deg": None if h is None else float(h)}
+                        if per is not None and float(per) != RobotConfig.control_period_s:
+                            c["period_s"] = float(per)
+                        if c not in out:
+                            out.append(c)
     return out
 
 
 def label(c: dict) -> str:
-    """A configuration's name, e.g. ``corridor/centre/r5/h15`` (``r1``: no half-angle)."""
+    """A configuration's name, e.g. ``corridor/centre/r5/h15`` (``r1``: no half-angle; ``/p0.5``: a
+    control period other than 0.1 s)."""
     s = f"{c['env']}/{c['origin']}/r{c['rays']}"
-    return s if c["half_deg"] is None else f"{s}/h{c['half_deg']:g}"
+    s = s if c["half_deg"] is None else f"{s}/h{c['half_deg']:g}"
+    return s if c.get("period_s") is None else f"{s}/p{c['period_s']:g}"
 
 
 def parse_label(text: str) -> dict:
     parts = text.split("/")
+    period = None
+    if len(parts) > 3 and parts[-1].startswith("p"):
+        try:
+            period = float(parts.pop().removeprefix("p"))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"bad control period in {text!r}") from None
     try:
         env, origin, r = parts[:3]
         rays = int(r.removeprefix("r"))
@@ -79,21 +94,32 @@ def parse_label(text: str) -> dict:
         raise argparse.ArgumentTypeError(f"expected ENV/ORIGIN/rN[/hDEG], got {text!r}") from None
     if origin not in ORIGINS or (rays == 1) != (half is None) or len(parts) > 4:
         raise argparse.ArgumentTypeError(f"bad configuration {text!r} (ORIGIN centre|transducer; rN/hDEG, r1 alone)")
-    return {"env": env, "origin": origin, "rays": rays, "half_deg": half}
+    c = {"env": env, "origin": origin, "rays": rays, "half_deg": half}
+    if period is not None:
+        if not period > 0:
+            raise argparse.ArgumentTypeError(f"control period must be positive in {text!r}")
+        c["period_s"] = period
+    return c
 
 
 def sim_settings(c: dict, time_limit_s=None):
     """(RobotConfig, SonarConfig, env) of a configuration."""
     import math
     from gprobot.config import RobotConfig, SonarConfig
-    robot = RobotConfig(sonar_origin=c["origin"], **({} if time_limit_s is None else {"time_limit_s": time_limit_s}))
+    extra = {} if time_limit_s is None else {"time_limit_s": time_limit_s}
+    if c.get("period_s") is not None:
+        extra["control_period_s"] = c["period_s"]
+    robot = RobotConfig(sonar_origin=c["origin"], **extra)
     sonar = SonarConfig(rays=c["rays"]) if c["half_deg"] is None else \
         SonarConfig(rays=c["rays"], half_angle_rad=math.radians(c["half_deg"]))
     return robot, sonar, c["env"]
 
 
 def _config_of(task: dict) -> dict:
-    return {k: task[k] for k in ("env", "origin", "rays", "half_deg")}
+    c = {k: task[k] for k in ("env", "origin", "rays", "half_deg")}
+    if task.get("period_s") is not None:
+        c["period_s"] = task["period_s"]
+    return c
 
 
 # --------------------------------------------------------------------------- tasks
@@ -175,6 +201,8 @@ def main(argv=None) -> int:
                    help="beam half-angles in degrees (default 7.5 15 25)")
     p.add_argument("--origins", nargs="+", choices=ORIGINS, default=list(ORIGINS), help="sonar origins")
     p.add_argument("--envs", nargs="+", default=list(ENVS), help="environments (default: corridor and its readings)")
+    p.add_argument("--periods", type=float, nargs="+", default=[None],
+                   help="control periods in seconds (default: gprobot's 0.1 s only)")
     p.add_argument("--stages", nargs="+", choices=("screen", "sample", "fig7"), default=["screen", "sample"],
                    help="what to run (default: screen sample; fig7 is the expensive one)")
     p.add_argument("--finalists", type=parse_label, nargs="+", default=None, metavar="CONFIG",
@@ -194,7 +222,7 @@ def main(argv=None) -> int:
     runs = 1 if quick and args.fig7_runs == 5 else args.fig7_runs
     tag = "paper_calibration_quick" if quick else "paper_calibration"
     cache = args.cache or (args.out / "runs" / tag)
-    grid = configurations(args.rays, args.half_deg, args.origins, args.envs)
+    grid = configurations(args.rays, args.half_deg, args.origins, args.envs, args.periods)
     t0 = time.perf_counter()
 
     def run(tasks, fn, key, desc):
@@ -323,7 +351,8 @@ def tables(doc: dict) -> str:
            "Fig. 7 strict 1 / 2 / 3 cases | Fig. 7 survived 1 / 2 / 3 | Fig. 7 strict in 3 cases | all inside (strict) |",
            "|---|---|---|---|---|---|---|---|---|---|"]
     for lab in sorted(rows, key=lambda s: (rows[s]["config"]["env"], rows[s]["config"]["origin"],
-                                           rows[s]["config"]["rays"], rows[s]["config"]["half_deg"] or 0)):
+                                           rows[s]["config"]["rays"], rows[s]["config"]["half_deg"] or 0,
+                                           rows[s]["config"].get("period_s") or 0)):
         r = rows[lab]
         sc, sa, f7 = r.get("screen"), r.get("sample"), r.get("fig7", {})
         f7s = " / ".join(_count(f7[str(k)]["strict"]) if str(k) in f7 else "-" for k in CASES) if f7 else "-"

@@ -111,6 +111,11 @@ def test_grid_and_labels(calib):
     for bad in ("corridor/sideways/r5/h15", "corridor/centre/r1/h15", "corridor/centre/r5", "corridor/centre/x"):
         with pytest.raises(argparse.ArgumentTypeError):
             calib.parse_label(bad)
+    # a control period other than gprobot's 0.1 s is a label suffix; 0.1 s leaves the old labels
+    timed = calib.configurations(rays=(1,), origins=("centre",), envs=("corridor",), periods=(None, 0.1, 0.5))
+    assert [calib.label(c) for c in timed] == ["corridor/centre/r1", "corridor/centre/r1/p0.5"]
+    assert calib.parse_label("corridor/centre/r1/p0.5") == timed[1]
+    assert calib.sim_settings(timed[1])[0].control_period_s == 0.5
     robot, sonar, env = calib.sim_settings(calib.parse_label("corridor_walls/transducer/r9/h25"))
     assert robot.sonar_origin == "transducer" and sonar.rays == 9 and sonar.half_angle_rad == pytest.approx(np.radians(25))
     assert env == "corridor_walls"
