@@ -550,7 +550,7 @@ def fallback(ls: replay.LogSet, parts: Sequence, train: Sequence[int], held: Seq
         out = Path(tmpdir.name) / "learned.npz"
     try:
         path = write(out, tables, info, ls)
-        eff = L.Learned(file=str(path))
+        eff = fx_mod.Learned(file=str(path))
         used = base + (eff,)
         lv = levels(ls, held, used, rows, fitness=fitness, seed=seed)
         lib_fx = fx_mod.pack(tuple(library_effects))

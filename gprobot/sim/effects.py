@@ -34,12 +34,13 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from typing import ClassVar, Iterable
 
 import numpy as np
 
 from ..errors import UsageError
-from . import pieces
+from . import learned, pieces
 from .slots import (  # the layout each effect declares its slots in
     SPECULAR_ANGLE, SPECULAR_MODE, NOISE_ABS, NOISE_REL, RING_PERIOD, BLIND_MIN, CROSSTALK_P, LATENCY,
     TURN_GAIN, SPEED_SCALE, SPEED_DECAY, ROT_ACCEL, TRANS_ACCEL, ODO_DIST, ODO_HEAD, BEAM_HALF, SONAR_LAG,
@@ -633,6 +634,44 @@ def strip_stochastic(fx: np.ndarray) -> np.ndarray:
     return f
 
 
+@dataclass(frozen=True)
+class Learned(Effect):
+    """A learned residual of sensing and actuation, read from ``file`` (written by
+    ``gprobot diagnose`` when the library leaves a part unexplained; ``docs/learned.md``,
+    the tables and their kernel pieces in :mod:`gprobot.sim.learned`).  NOT in the
+    library and not in :data:`EFFECTS`: it is the fallback when no library effect explains
+    a part, and its one parameter is a file, not a slot.  Spec: ``learned:FILE`` or
+    ``learned:file=FILE``; :func:`pack` appends its tables after the library's slots."""
+
+    name: ClassVar[str] = "learned"
+    part: ClassVar[str] = "sensing"
+    in_library: ClassVar[bool] = False
+    file: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.file:
+            raise UsageError("effect 'learned' needs a file: learned:FILE")
+        object.__setattr__(self, "file", str(Path(self.file).expanduser().resolve()))
+        learned.tail_of_file(self.file)          # a missing or bad file fails here, with one message
+
+    def apply(self, p):
+        pass                                     # no library slot: everything is in the tail
+
+    def tail(self) -> np.ndarray:
+        """The packed tables that ride at the end of the parameter vector."""
+        return learned.tail_of_file(self.file)
+
+    def spec(self) -> str:
+        return f"learned:file={self.file}"
+
+    def magnitudes(self) -> dict:
+        return {"file": self.file}
+
+
+if learned.TAIL_START != N_PARAMS:
+    raise TypeError(f"the learned effect's tables start at {learned.TAIL_START}, not at N_PARAMS={N_PARAMS}")
+
+
 def pack(effects: Iterable[Effect] = ()) -> np.ndarray:
     """The parameter vector of the pipeline with these effects on (nominal if none)."""
     p = NOMINAL.copy()
@@ -661,8 +700,7 @@ def parse_spec(spec: str) -> tuple[Effect, ...]:
             continue
         name, _, args = part.partition(":")
         name = name.strip()
-        if name == "learned":                # learned:FILE or learned:file=FILE (gprobot/sim/learned.py)
-            from .learned import Learned
+        if name == "learned":                # learned:FILE or learned:file=FILE (docs/learned.md)
             path = args.strip()
             out.append(Learned(file=path[len("file="):] if path.startswith("file=") else path))
             continue

@@ -34,22 +34,23 @@ from __future__ import annotations
 
 import hashlib
 import math
-from dataclasses import dataclass
 from pathlib import Path
-from typing import ClassVar
 
 import numba
 import numpy as np
 
 from ..errors import UsageError
-from . import effects as _effects
 from . import pieces
+from . import slots as _slots
 from .raycast import cast_ray, incidence_rad
 
 FORMAT = "gprobot-learned"
 VERSION = 1
 MAGIC = 14014.0        # fx[N_PARAMS + H_MAGIC]: the learned tables are there
-_N_PARAMS = _effects.N_PARAMS
+#: where the tail starts: after the library's slots (``effects`` checks it equals its N_PARAMS;
+#: this module does not import ``effects``, which holds the ``Learned`` effect class)
+TAIL_START = 1 + max(v for k, v in vars(_slots).items() if k.isupper() and isinstance(v, int))
+_N_PARAMS = TAIL_START
 
 # --- header of the packed tail (offsets relative to the tail's start) -----------
 H_MAGIC, H_VERSION, H_NS, H_NR, H_NI, H_NN, H_NQ, H_SENS, H_MOT, H_REDGES, H_IEDGES, H_NB_MARGIN, \
@@ -350,37 +351,3 @@ def tail_of_file(path: str | Path) -> np.ndarray:
 
 def file_sha256(path: str | Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
-
-@dataclass(frozen=True)
-class Learned(_effects.Effect):
-    """A learned residual of sensing and actuation, read from ``file`` (written by
-    ``gprobot diagnose`` when the library leaves a material residual, ``docs/learned.md``).
-    NOT in the diagnosis library: it is the fallback when no library effect explains a part.
-    Spec: ``learned:FILE`` or ``learned:file=FILE``."""
-
-    name: ClassVar[str] = "learned"
-    part: ClassVar[str] = "sensing"
-    in_library: ClassVar[bool] = False
-    ranges: ClassVar[dict] = {}
-    file: str = ""
-
-    def __post_init__(self) -> None:
-        if not self.file:
-            raise UsageError("effect 'learned' needs a file: learned:FILE")
-        object.__setattr__(self, "file", str(Path(self.file).expanduser().resolve()))
-        tail_of_file(self.file)          # a missing or bad file fails here, with one message
-
-    def apply(self, p):
-        pass                             # nothing in the library's slots: everything is in the tail
-
-    def tail(self) -> np.ndarray:
-        """The packed tables that ride at the end of the parameter vector."""
-        return tail_of_file(self.file)
-
-    def spec(self) -> str:
-        return f"learned:file={self.file}"
-
-    def magnitudes(self) -> dict:
-        return {"file": self.file}
