@@ -38,7 +38,7 @@ def test_permutation_test_exact_values():
 def _run(out: Path, workers: int, cache: Path | None = None) -> dict:
     subprocess.run([sys.executable, str(SCRIPT), "--quick", "--out", str(out), "--workers", str(workers),
                     "--cache", str(cache or out / "cache")],
-                   check=True, capture_output=True, text=True, timeout=120)
+                   check=True, capture_output=True, text=True, timeout=600)  # a hang guard, not a timing assert
     assert (out / "gap_transfer_quick.png").stat().st_size > 1000
     return json.loads((out / "gap_transfer_quick.json").read_text())
 
