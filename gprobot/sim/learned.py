@@ -5,7 +5,7 @@ side lobes, materials), :mod:`gprobot.gap.learn` fits the *residual* of the
 physics the simulator already models, from the training runs only, and stores
 it in a file (``.npz``, :func:`save` / :func:`load`).  ``--effects
 learned:FILE`` (or ``learned:file=FILE``) puts it into the simulator: the
-:class:`Learned` effect packs the file's tables at the END of the parameter
+``effects.Learned`` effect packs the file's tables at the END of the parameter
 vector (``fx[N_PARAMS:]``), so no kernel signature changes, and with it off the
 vector - and so the simulator - is exactly what it was.
 
@@ -19,8 +19,10 @@ Model class: binned empirical conditional distributions (docs/learned.md says wh
   absolute value - a dead or stuck sonar, a lost echo -, or its own reading plus
   a jump - the nearest ray's echo lost, a farther one heard) and the quantiles of
   the residual about the source, of the absolute value and of the jump.
-  A reading is drawn with the project's counter-based hash (``pieces.hash_uniform``) of (seed, case,
-  step, sonar), so runs do not depend on thread count.
+  A reading is drawn with the project's counter-based hash
+  (``pieces.hash_uniform``) of (seed, case, step, sonar) - or, for a cell whose
+  source follows the place, of (seed, place, heading) - so runs do not depend
+  on thread count.
 * **actuation** - the mean residual motion per period (along-track, lateral,
   heading) given the command history: the sign of this period's and the
   previous period's turn command and how many periods the command has been in
@@ -28,7 +30,8 @@ Model class: binned empirical conditional distributions (docs/learned.md says wh
   the tracker's noise, which is not motion.
 
 It conditions on the local sensing geometry and on the commands, never on the
-robot's position, so it applies wherever the same geometry recurs.
+robot's position, so it applies wherever the same geometry recurs.  This module
+does not import ``effects`` (which holds the ``Learned`` class and imports it).
 """
 from __future__ import annotations
 
