@@ -91,14 +91,7 @@ def _windows_learned(poses, wv, cells, starts, dt, horizon, fx, out):
                 kernel.move(p, wv[t, 0], wv[t, 1], dt)
                 L.shift(fx, p, wv[t, 0] * dt, cells[t])
             e = k + horizon
-            ex = poses[e, 0] - p[0]
-            ey = poses[e, 1] - p[1]
-            c = math.cos(poses[k, 2])
-            s = math.sin(poses[k, 2])
-            out[k, 0] = c * ex + s * ey
-            out[k, 1] = -s * ex + c * ey
-            d = poses[e, 2] - p[2]
-            out[k, 2] = math.atan2(math.sin(d), math.cos(d))
+            replay._frame_residual(poses, k, e, p, poses[e, 2] - p[2], out)
             k += horizon
 
 
