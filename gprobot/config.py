@@ -164,8 +164,9 @@ SIM_PRESETS: dict[str, SimPreset] = {
                                     "robot's centre, envs/corridor.json"),
     # the calibration's pick (docs/calibration.md): the configuration nearest the paper's counts
     "paper": SimPreset("paper", "calibrated on the paper's counts: one ray per sonar (its axis), readings from the "
-                                "robot's centre, start poses along the side walls (envs/corridor_walls.json)",
-                       sonar=SonarConfig(rays=1), env="corridor_walls"),
+                                "robot's centre, a 2 s control period, start poses along the side walls "
+                                "(envs/corridor_walls.json)",
+                       robot=RobotConfig(control_period_s=2.0), sonar=SonarConfig(rays=1), env="corridor_walls"),
 }
 
 #: the preset the commands use when none is given
