@@ -159,3 +159,9 @@ def test_quick_fig7_counts_and_the_three_case_check(calib, tmp_path):
     assert f7["3"]["strict_in_3_cases"]["k"] == f7["3"]["strict"]["k"]
     assert f7["3"]["success_in_3_cases"]["k"] == f7["3"]["success"]["k"]
     assert all(f7[k]["strict"]["paper_k"] == calib.PAPER_FIG7[int(k)] for k in f7)
+
+
+def test_the_paper_preset_is_the_calibrated_configuration(calib):
+    # docs/calibration.md: --sim paper is corridor_walls/centre/r1/p2 of the experiment's tables
+    p = sim_preset("paper")
+    assert calib.sim_settings(calib.parse_label("corridor_walls/centre/r1/p2")) == (p.robot, p.sonar, p.env)
