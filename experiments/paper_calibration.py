@@ -188,7 +188,7 @@ def screen_finalists(screen: dict[str, dict]) -> list[str]:
     """Configurations worth 75,000 samples and Fig. 7 runs: inside the paper's 0/3,750 interval
     (at most 3 strict successes) and not dead (some individual survives every case, so
     evolution has something to find)."""
-    lo, hi = C.clopper_pearson(*PAPER_SAMPLE["first"])
+    hi = C.clopper_pearson(*PAPER_SAMPLE["first"])[1]
     return [lab for lab, r in screen.items()
             if r["strict"] / r["n"] <= hi and r["success"] > 0]
 

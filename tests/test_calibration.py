@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from gprobot import cli
-from gprobot.config import DEFAULT_ENV, SIM_PRESETS, RobotConfig, SonarConfig, sim_preset
+from gprobot.config import DEFAULT_ENV, RobotConfig, SonarConfig, sim_preset
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import experiment_scripts  # noqa: E402  (tests/: the experiments' module loader)
