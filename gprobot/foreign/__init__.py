@@ -1,4 +1,6 @@
-"""A second pseudo-reality generator, written apart from gprobot's simulator (issue 9, item 6).
+"""A second pseudo-reality generator, written apart from gprobot's simulator.
+
+It validates the gap diagnosis on physics it did not write (docs/foreign.md).
 
 It has its own environment reader, ray caster, sonar beam sampling, 1 ms
 wheel-level motion integration, odometry with per-run errors, firing

@@ -38,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     from .effects import EFFECT_NAMES
     ap = argparse.ArgumentParser(
         prog="python -m gprobot.foreign",
-        description="Write run logs (shared/spec/runlog.md) from the foreign pseudo-reality: "
+        description="Write run logs (docs/runlog.md) from the foreign pseudo-reality: "
                     "physics written apart from gprobot's simulator, with optional hidden effects. "
                     "One log per program and run; the effects and the per-run nuisances go into a "
                     "sealed truth file beside the log directory (docs/foreign.md).",

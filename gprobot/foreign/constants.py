@@ -1,7 +1,8 @@
 """The B21's physical constants, written down again from the spec, not imported.
 
-Every number here is copied by hand from ``shared/spec/b21.md`` (sections
-"Robot", "Sonar ring", "Terminals", "Fitness") so that this generator shares
+Every number here is copied by hand from the project's shared B21 spec (its
+sections "Robot", "Sonar ring", "Terminals", "Fitness"; the same facts are in
+``docs/conventions.md``) so that this generator shares
 no code with :mod:`gprobot.config` or :mod:`gprobot.sim`: if either of them
 got a constant wrong, the two generators would disagree and the validation
 would show it.  Choices that are this generator's own (the wheel track, the
@@ -29,7 +30,7 @@ SONAR_ORIGIN = "centre"          # readings are distances from the robot's centr
 SONAR_MAX_TRANSDUCER_M = 5.0     # 30 ms echo window, from the transducer
 SONAR_MAX_M = round(SONAR_MAX_TRANSDUCER_M + RADIUS_M, 3)   # 5.267 m from the centre = no echo
 BEAM_HALF_DEG = 15.0             # nominal cone +-15 deg (Polaroid 6500 main lobe)
-READING_QUANTUM_M = 0.001        # readings are rounded to 1 mm *(foreign, issue 9)*
+READING_QUANTUM_M = 0.001        # readings are rounded to 1 mm *(foreign's own choice)*
 
 
 def sonar_bearing_rad(k: int) -> float:
@@ -47,8 +48,8 @@ SUBSTEP_S = 0.001                # motion integrated in 1 ms substeps
 SUBSTEPS_PER_PERIOD = 100        # CONTROL_PERIOD_S / SUBSTEP_S
 TRACK_M = 0.40                   # wheel track of the equivalent differential drive
 BEAM_RESOLUTION_DEG = 2.0        # rays over a cone at most this far apart (17 over +-15 deg)
-TRACKER_SIGMA_M = 0.005          # external tracker noise, per axis (issue 9)
-TRACKER_SIGMA_RAD = 0.5 * DEG    # tracker heading noise (issue 9)
+TRACKER_SIGMA_M = 0.005          # external tracker noise, per axis (docs/foreign.md)
+TRACKER_SIGMA_RAD = 0.5 * DEG    # tracker heading noise (docs/foreign.md)
 START_CLEARANCE_M = 0.45         # drawn start poses: centre this far from every wall, and
                                  # every nominal reading at least this long (brief of item 6)
 START_FRONT_M = 1.0              # ... and the front sonars (FM) this long: room to turn round

@@ -2,7 +2,7 @@
 
 Every log is one program driven from one start pose in this package's own
 physics (:mod:`gprobot.foreign.physics`) and written in the shared run-log
-format (``shared/spec/runlog.md``) with ``gprobot.runlog``'s writer.  The
+format (``docs/runlog.md``) with ``gprobot.runlog``'s writer.  The
 effects and the per-run nuisances (odometry scale errors, heading drift,
 tracker noise) go only into a sealed truth file beside the log directory.
 """
@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+from tqdm import tqdm
 
 from .. import runlog
 from ..errors import UsageError
@@ -49,7 +50,7 @@ MAGNITUDES: dict[str, dict] = {
 RING_PERIOD_S = (0.2, 1.5)            # gprobot's range for ring period_s
 RING_B21_INTERVAL_S = (0.10, 0.11)    # the issue's form: 4 interleaved groups, one every 0.10-0.11 s
 
-#: per-run nuisances (issue 9): |scale error| of odometry distance and turning, and
+#: per-run nuisances: |scale error| of odometry distance and turning, and
 #: |heading drift| at full speed (rad/s); each with a random sign
 ODO_SCALE_ERR = (0.01, 0.02)
 ODO_DRIFT_RPS = (0.005 * C.DEG, 0.02 * C.DEG)
@@ -229,13 +230,6 @@ def simulate(program: Program, env: Environment, pose0, effects: Sequence[E.Effe
             "end_sonar": None if why != P.REASON_SONAR else end_sonar}
 
 
-def _bar(total: int, on: bool):
-    if on:
-        from tqdm import tqdm
-        return tqdm(total=total, desc="foreign", unit="log", file=sys.stderr)
-    return None
-
-
 def generate(programs: Sequence[str], effects: str | Sequence[E.Effect], runs: int, log_dir: str | os.PathLike,
              env: str | os.PathLike | Environment = "corridor", seed: int = 0, tracker: bool = True,
              time_limit_s: float = C.TIME_LIMIT_S, truth_path: str | os.PathLike | None = None,
@@ -290,7 +284,7 @@ def generate(programs: Sequence[str], effects: str | Sequence[E.Effect], runs: i
     poses = {r: start_pose(world, seed, r) for r in range(first_run, first_run + runs)}
     log_dir.mkdir(parents=True, exist_ok=True)
     paths, per_log = [], {}
-    bar = _bar(len(progs) * runs, progress)
+    bar = tqdm(total=len(progs) * runs, desc="foreign", unit="log", file=sys.stderr, disable=not progress)
     for p, prog in enumerate(progs):
         for r in range(first_run, first_run + runs):
             odo = nuisances(seed, p, r, odo_fx)
@@ -312,10 +306,8 @@ def generate(programs: Sequence[str], effects: str | Sequence[E.Effect], runs: i
             paths.append(path)
             per_log[path.name] = {**odo, "start_pose": [float(v) for v in poses[r]],
                                   "reason": res["reason"], "survival_s": res["t_end"]}
-            if bar is not None:
-                bar.update(1)
-    if bar is not None:
-        bar.close()
+            bar.update(1)
+    bar.close()
     doc = {"generator": "foreign", "effects": E.format_spec(fxs),
            "effect_list": [{"name": e.name, "in_library": e.in_library, **e.params()} for e in fxs],
            "seed": int(seed), "environment": world.name,

@@ -3,7 +3,7 @@
 A pseudo-reality (Ligot & Birattari 2020) is the nominal simulator plus
 unmodelled effects from :mod:`gprobot.sim.effects`.  :func:`record` drives
 controllers in it and writes one run log per case, exactly as the B21 bridge
-would (``shared/spec/runlog.md``): the readings the controller saw, the
+would (``docs/runlog.md``): the readings the controller saw, the
 commands it issued, odometry (with the drift of the ``odometry`` effect, if
 any) and, when asked, a tracker pose with a little Gaussian noise.  The logs
 never name the effects: those go only into a sealed truth file
@@ -54,6 +54,8 @@ def draw_effect(name: str, rng: np.random.Generator, level: float | None = None)
     cls = fx.EFFECTS[name]
     kwargs = {}
     for f in dataclasses.fields(cls):
+        if f.name in cls.form_params:
+            continue                     # the effect's form keeps the library's (never drawn)
         alts = BLIND_MAGNITUDES[name][f.name]
         lo, hi = alts[int(rng.integers(len(alts)))]
         u = rng.uniform() if level is None else float(level)
