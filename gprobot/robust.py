@@ -296,7 +296,8 @@ def diagnosis_draws(doc: dict, n: int, seed: int, spec: str = "diagnosis") -> li
         for t in tied:
             on = rng.uniform() < AMBIGUOUS_SHARE
             cls = fx.EFFECTS[t]
-            kw = {f.name: _draw(rng, BLIND_MAGNITUDES[t][f.name], _is_int(f)) for f in dataclasses.fields(cls)}
+            kw = {f.name: _draw(rng, BLIND_MAGNITUDES[t][f.name], _is_int(f)) for f in dataclasses.fields(cls)
+                  if f.name not in cls.form_params}      # the effect's form: the library's
             if on:
                 conf.append(_make(cls, kw, spec))
         out.append(tuple(conf))

@@ -239,3 +239,95 @@ def test_absorbing_walls_only_lose_echoes_and_only_on_their_segments():
             assert rates == [0.0, 0.0, 0.0]            # the other walls never absorb
         else:
             assert rates[0] < rates[1] < rates[2]      # growing with incidence
+
+
+# --- the ring's firing schedule (its form, read from the logs by the diagnosis) -------------
+def _schedules():
+    """Every schedule the ring can take: (groups, interleave, order_step)."""
+    import math
+    return [(g, i, k) for g in (1, 2, 3, 4, 6, 8, 12, 24) for i in (0, 1) for k in range(1, max(g, 2))
+            if math.gcd(k, g) == 1]
+
+
+def test_the_default_schedule_is_the_library_sequence_bit_for_bit():
+    plain = effects.parse_spec("ring:period_s=0.5")
+    explicit = effects.parse_spec("ring:period_s=0.5,groups=24,interleave=1,order_step=1")
+    assert plain == explicit and effects.format_spec(explicit) == "ring:period_s=0.5"   # spec unchanged
+    assert plain[0].magnitudes() == {"period_s": 0.5}
+    assert np.array_equal(effects.pack(plain), effects.pack(explicit))
+    assert np.array_equal(effects.pack(()), effects.NOMINAL)
+    # the phases of the library's sequence: sonar i fires at i * period / 24
+    fx = effects.pack(plain)
+    from gprobot.sim import pieces
+    for step in range(1, 60):
+        t = step * 0.1
+        for i in range(24):
+            ph = i * 0.5 / 24
+            assert pieces.ring_fires(i, 24, step, 0.1, fx) == (np.floor((t - ph) / 0.5) != np.floor((t - 0.1 - ph) / 0.5))
+    assert list(plain[0].firing_slots()) == list(range(24))
+
+
+def test_the_schedule_matches_the_foreign_generators_grammar():
+    """Group of each sonar and firing order as the foreign generator (written apart) defines
+    them: the n-th group firing is group order[n mod groups], so a group's slot is that n."""
+    from gprobot.foreign import effects as foreign
+    for g, i, k in [s for s in _schedules() if s[0] >= 2]:          # it has 2 groups or more
+        ring = effects.RingFiring(period_s=1.0, groups=g, interleave=i, order_step=k)
+        theirs = foreign.Ring(period_s=1.0, groups=g, interleave=i, order_step=k)
+        slot_of_group = {int(grp): n for n, grp in enumerate(theirs.firing_order())}
+        assert [slot_of_group[int(grp)] for grp in theirs.sonar_groups()] == list(ring.firing_slots()), (g, i, k)
+
+
+def test_a_schedule_fires_its_groups_together_and_in_order():
+    spec = "ring:period_s=0.66,groups=6,interleave=0,order_step=5"
+    t = Simulator("corridor", cases=1, robot=_short(), effects=spec).trajectory(PROG, 0)
+    fx = effects.pack(effects.parse_spec(spec))
+    from gprobot.sim import pieces
+    fires = np.array([[pieces.ring_fires(i, 24, k, 0.1, fx) for i in range(24)] for k in range(1, 200)])
+    for grp in range(6):                              # contiguous blocks fire at the same steps
+        block = fires[:, 4 * grp:4 * grp + 4]
+        assert (block == block[:, :1]).all()
+    assert (fires.sum(axis=1) <= 8).all() and fires.any(axis=0).all()
+    first = [int(np.argmax(fires[:, 4 * grp])) + 1 for grp in range(6)]
+    # slot m fires first at m x 0.11 s, in the step that ends after it (slot 0: a period in);
+    # group 5 * m mod 6 has slot m, so groups 0..5 have slots 0, 5, 4, 3, 2, 1
+    assert first == [7, 6, 5, 4, 3, 2]
+    # a sonar that did not fire repeats its reading bit for bit
+    rows = min(len(t.sonar) - 1, fires.shape[0])
+    d = np.diff(t.sonar[:rows + 1], axis=0) != 0
+    assert not (d & ~fires[:rows]).any()
+
+
+def test_bad_schedules_are_usage_errors():
+    for bad in ("ring:groups=5", "ring:groups=12,order_step=4", "ring:interleave=2", "ring:groups=0"):
+        with pytest.raises(UsageError):
+            effects.parse_spec(bad)
+
+
+def test_the_memo_is_exact_with_a_schedule():
+    from gprobot import evolve
+    from gprobot.config import RobotConfig
+    pop = evolve.ramped_half_and_half(evolve.make_rng(3), 40, 2, 6)
+    spec = "ring:period_s=0.66,groups=6,interleave=0,order_step=5;noise:sigma_m=0.01"
+    a = Simulator("corridor", 2, robot=RobotConfig(time_limit_s=40.0), effects=spec, seed=4, memo=False)
+    b = Simulator("corridor", 2, robot=RobotConfig(time_limit_s=40.0), effects=spec, seed=4, memo=True)
+    x, y = a.evaluate_cases(pop), b.evaluate_cases(pop)
+    for name in ("survival_s", "rotation_sum_rad", "reason", "raw_case"):
+        assert np.array_equal(getattr(x, name), getattr(y, name)), name
+    plain = Simulator("corridor", 2, robot=RobotConfig(time_limit_s=40.0), effects="ring:period_s=0.66;noise:sigma_m=0.01",
+                      seed=4, memo=False).evaluate_cases(pop)
+    assert not np.array_equal(plain.survival_s, x.survival_s) or not np.array_equal(plain.raw_case, x.raw_case)
+
+
+def test_the_diagnosis_maps_a_read_schedule_onto_the_rings_form():
+    from gprobot.gap.fit import ring_form
+    for g, i, k in _schedules():
+        ring = effects.RingFiring(period_s=1.0, groups=g, interleave=i, order_step=k)
+        slots = ring.firing_slots()
+        order = [[s + 1 for s in range(24) if slots[s] == m] for m in range(g)]
+        for turn in (0, g // 2):                      # the logs show the order from any phase
+            form = ring_form(order[turn:] + order[:turn])
+            assert form is not None, (g, i, k)
+            assert list(effects.RingFiring(period_s=1.0, **form).firing_slots()) == list(slots), (g, i, k)
+    assert ring_form([[1, 2], [3, 4]] + [[s] for s in range(5, 25)]) is None     # not a form of the ring
+    assert ring_form([[s] for s in range(1, 25)]) == {"groups": 24, "interleave": 1, "order_step": 1}

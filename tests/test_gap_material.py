@@ -100,6 +100,29 @@ def test_ring_groups_are_read_from_the_logs(tmp):
     assert doc["verdict"] == "identified" and doc["effects"][0]["name"] == "ring", doc["parts"]["sensing"]
     assert doc["effects"][0]["values"]["groups"] == 4
     assert doc["effects"][0]["rank"] == 1
+    # the schedule is the effect's form: the corrected simulator fires the same groups
+    spec = doc["effects"][0]["spec"]
+    assert spec.startswith("ring:period_s=") and spec.endswith(",groups=4,interleave=1,order_step=1"), spec
+
+
+def test_a_ring_schedule_read_from_the_logs_is_what_the_simulator_fires(tmp):
+    """Contiguous blocks of 4 sonars, fired in the order 0, 5, 4, 3, 2, 1: the diagnosis names
+    that schedule in its spec, and the simulator with it repeats readings where the logs do."""
+    d = _foreign(tmp, "fring6", "ring:period_s=0.6,groups=6,interleave=0,order_step=5")
+    doc = diagnosis.diagnose([d]).doc
+    e = doc["effects"][0]
+    assert e["name"] == "ring" and e["spec"].endswith(",groups=6,interleave=0,order_step=5"), e["spec"]
+    ls = replay.load_logs([d])
+    maxr = ls.robot.sonar_limit_m
+
+    def agreement(spec):
+        S = replay.predict_sonar(ls, fx.pack(fx.parse_spec(spec)))
+        same = ls.log_of[1:] == ls.log_of[:-1]
+        ok = same[:, None] & (ls.sonar[1:] < maxr - 1e-6) & (ls.sonar[:-1] < maxr - 1e-6)
+        return ((S[1:] != S[:-1]) == (ls.sonar[1:] != ls.sonar[:-1]))[ok].mean()
+    fitted = agreement(e["spec"])
+    library = agreement(e["spec"].split(",groups")[0])   # the same period, the library's sequence
+    assert fitted > 0.95 and fitted > library + 0.1, (fitted, library)
 
 
 def test_effects_are_ranked_by_held_out_behaviour_explained(tmp):

@@ -127,7 +127,8 @@ def test_bad_diagnosis_files_are_usage_errors(tmp_path):
 def test_diagnosis_values_without_a_slot_are_left_out(tmp_path):
     doc = {"effects": [{"name": "ring", "values": {"period_s": 0.4, "groups": 4, "group_interval_s": 0.1},
                         "uncertainty": {"period_s": 0.0, "groups": 0.0}}]}
-    assert robust.parse(f"{_diag(tmp_path, doc)}:2").configurations == ((fx.RingFiring(period_s=0.4),),) * 2
+    # group_interval_s has no slot; groups is the ring's form (its firing schedule) and is kept
+    assert robust.parse(f"{_diag(tmp_path, doc)}:2").configurations == ((fx.RingFiring(period_s=0.4, groups=4),),) * 2
 
 
 @pytest.mark.parametrize("rule", ["median", "q", "q1.5", "q-0.1", "worst-case"])

@@ -246,8 +246,9 @@ class Candidate:
 
 
 def candidate(cls: type[fx_mod.Effect]) -> Candidate:
-    """The fitter's view of an effect class: its part, parameters, fit grid."""
-    params = cls.params()
+    """The fitter's view of an effect class: its part, parameters, fit grid (not the
+    parameters of its form, read from the logs: ``Effect.form_params``)."""
+    params = tuple(p for p in cls.params() if p not in cls.form_params)
     return Candidate(cls.name, cls.part, params, tuple(cls.grid[p] for p in params), tuple(cls.discrete),
                      tuple(cls.quantum.items()))
 
@@ -337,6 +338,34 @@ def ring_period_hint(ls: replay.LogSet) -> float | None:
     return float(np.median(est))
 
 
+def ring_form(groups_in_firing_order: Sequence[Sequence[int]], n: int = 24) -> dict | None:
+    """The ring effect's form (``groups``, ``interleave``, ``order_step``) of a firing
+    schedule read from the logs (groups of sonars numbered 1-n, in firing order around
+    the ring period, :func:`replay.ring_schedule`), or None when the schedule is not one
+    of the forms the effect can take (then only the period is used).
+
+    The groups must be the interleaved (sonar i in group i mod G) or the contiguous
+    (blocks of n / G) partition of the sonars; the order, started at the group of sonar
+    1 (the simulator's phase 0), must step by a constant ``order_step`` modulo G.
+    """
+    groups = [sorted(int(i) - 1 for i in g) for g in groups_in_firing_order]
+    g_n = len(groups)
+    if g_n < 1 or n % g_n or sorted(i for g in groups for i in g) != list(range(n)):
+        return None
+    for interleave in (1, 0):
+        index = (lambda i: i % g_n) if interleave else (lambda i: i // (n // g_n))
+        ids = [index(g[0]) for g in groups]
+        if any(index(i) != gi for g, gi in zip(groups, ids) for i in g) or len(set(ids)) != g_n:
+            continue
+        start = ids.index(0)
+        seq = ids[start:] + ids[:start]
+        step = seq[1] if g_n > 1 else 1
+        if math.gcd(step, g_n) != 1 or any(seq[m] != (m * step) % g_n for m in range(g_n)):
+            return None
+        return {"groups": g_n, "interleave": interleave, "order_step": step}
+    return None
+
+
 class SensingData(PartData):
     part = "sensing"
 
@@ -405,14 +434,26 @@ class SensingData(PartData):
             if nll < best_nll:
                 best, best_nll = (t0, ev, S), nll
         t0, ev, S_best = best
-        eff = fx_mod.EFFECTS["ring"](period_s=float(min(max(sc["cycle_s"], 0.1), 2.0)))
-        vals = {"period_s": round(float(sc["cycle_s"]), 6), "groups": int(sc["n_groups"]),
+        # the schedule as the ring effect's form, so the corrected simulator fires the same way
+        form = ring_form(sc["groups_in_firing_order"], len(self.ls.bearings)) or {}
+        eff = fx_mod.EFFECTS["ring"](period_s=float(min(max(sc["cycle_s"], 0.1), 2.0)), **form)
+        # "groups" is the ring's form parameter: only when the schedule is one of its forms
+        n_key = "groups" if form else "groups_read"
+        vals = {"period_s": round(float(sc["cycle_s"]), 6), n_key: int(sc["n_groups"]),
                 "group_interval_s": round(gi, 6)}
-        unc = {"period_s": 0.5 * self.ls.robot.control_period_s, "groups": 0.0, "group_interval_s": 0.0}
+        unc = {"period_s": 0.5 * self.ls.robot.control_period_s, n_key: 0.0, "group_interval_s": 0.0}
+        own = bool(form) and eff.spec() != fx_mod.RingFiring(period_s=eff.period_s).spec()
+        if own:         # not the library's sequence: say which (what tells schedules apart only)
+            if 1 < form["groups"] < len(self.ls.bearings):
+                vals["interleave"], unc["interleave"] = form["interleave"], 0.0
+            if form["groups"] > 2:
+                vals["order_step"], unc["order_step"] = form["order_step"], 0.0
         fit = Fit(("ring",), self.part, (eff,), {"ring": vals}, {"ring": unc}, ev, [], [])
         fit.prediction = S_best
         fit.form = {"schedule": "read from the logs", "groups_in_firing_order": sc["groups_in_firing_order"],
                     "sensed_at": "the step's pose" if t0 is None else f"the group's firing, phase {t0:.3f} s"}
+        if own:
+            fit.form["simulator_form"] = {k: int(v) for k, v in form.items()}
         return [fit]
 
     def _stale_variant(self, f, train) -> list:

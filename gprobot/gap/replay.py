@@ -428,10 +428,11 @@ def predict_sonar_at(ls: LogSet, fx: np.ndarray, rows: np.ndarray, poses: np.nda
     return out
 
 
-#: the sensing effects with memory: the replay senses at each pose without them, then
-#: applies them over the steps of each log (:func:`apply_timing`)
-TIMING_SLOTS = np.array(sorted(c.slots[p] for c in fx_mod.EFFECTS.values() if c.part == "sensing"
-                               for p in c.memory), dtype=np.int64)
+#: the sensing effects with memory (and their forms, e.g. the ring's schedule): the replay
+#: senses at each pose without them, then applies them over the steps of each log
+#: (:func:`apply_timing`)
+TIMING_SLOTS = np.array(sorted(c.slots[p] for c in fx_mod.EFFECTS.values() if c.part == "sensing" and c.memory
+                               for p in c.memory + tuple(c.form_params)), dtype=np.int64)
 
 
 def at_pose(fx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

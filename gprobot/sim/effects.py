@@ -44,7 +44,7 @@ from . import learned, pieces
 from .slots import (  # the layout each effect declares its slots in
     SPECULAR_ANGLE, SPECULAR_MODE, NOISE_ABS, NOISE_REL, RING_PERIOD, BLIND_MIN, CROSSTALK_P, LATENCY,
     TURN_GAIN, SPEED_SCALE, SPEED_DECAY, ROT_ACCEL, TRANS_ACCEL, ODO_DIST, ODO_HEAD, BEAM_HALF, SONAR_LAG,
-    DEAD_SONAR, SIDE_LOBE_DEG, SIDE_LOBE_P, ABSORB_P, ABSORB_PARITY)
+    DEAD_SONAR, SIDE_LOBE_DEG, SIDE_LOBE_P, ABSORB_P, ABSORB_PARITY, RING_GROUPS, RING_INTERLEAVE, RING_ORDER)
 
 DEG = math.pi / 180.0
 
@@ -84,6 +84,11 @@ class Effect:
       ``quantum``: parameter -> smallest meaningful step;
     * ``blind``: parameter -> list of (low, high) alternatives the blind validation
       draws from (``{}``: never drawn);
+    * ``form_params``: parameters of the effect's *form* (e.g. the ring's firing
+      schedule), read from the logs by the diagnosis rather than fitted on the grid,
+      never drawn blind (no grid or blind entry needed); at their default (the
+      library's form) they are left out of :meth:`spec` and :meth:`magnitudes`, so
+      every spec and result from before the form existed reads the same;
     * ``piece``: the name of its compiled kernel piece in :mod:`gprobot.sim.pieces`.
     """
 
@@ -101,6 +106,7 @@ class Effect:
     discrete: ClassVar[tuple] = ()
     quantum: ClassVar[dict] = {}
     blind: ClassVar[dict] = {}
+    form_params: ClassVar[tuple] = ()
     piece: ClassVar[str] = ""
 
     def __post_init__(self) -> None:
@@ -131,13 +137,21 @@ class Effect:
         for p, i in self.slots.items():
             params[i] = self.slot_value(p, getattr(self, p))
 
+    def _shown(self) -> list:
+        """The fields a spec and the magnitudes show: the form's parameters only when one
+        of them is off its default (the library's form)."""
+        fields = dataclasses.fields(self)
+        if any(getattr(self, f.name) != f.default for f in fields if f.name in self.form_params):
+            return list(fields)
+        return [f for f in fields if f.name not in self.form_params]
+
     def spec(self) -> str:
         args = ",".join(f"{f.name}={getattr(self, f.name):g}" if isinstance(getattr(self, f.name), float)
-                        else f"{f.name}={getattr(self, f.name)}" for f in dataclasses.fields(self))
+                        else f"{f.name}={getattr(self, f.name)}" for f in self._shown())
         return f"{self.name}:{args}" if args else self.name
 
     def magnitudes(self) -> dict:
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return {f.name: getattr(self, f.name) for f in self._shown()}
 
 
 EFFECTS: dict[str, type[Effect]] = {}
@@ -168,12 +182,13 @@ def register(cls: type[Effect]) -> type[Effect]:
     for p, i in cls.slots.items():
         if not isinstance(i, int) or i < 0 or i in used:
             raise TypeError(f"{what}: slot {i!r} of {p} clashes with {used.get(i, 'nothing valid')}")
+    form = set(cls.__dict__.get("form_params", ()))
     if set(cls.off) - set(params) or set(cls.memory) - set(params) or set(cls.discrete) - set(params) \
-            or set(cls.quantum) - set(params):
+            or set(cls.quantum) - set(params) or form - set(params):
         raise TypeError(f"{what}: off/memory/discrete/quantum name a parameter it does not have")
     if cls.grid is not None:
-        if set(cls.grid) != set(params):
-            raise TypeError(f"{what}: the fit grid needs values for every parameter {params}")
+        if set(cls.grid) != set(params) - form:
+            raise TypeError(f"{what}: the fit grid needs values for every parameter {params} but its form's")
         for p, vals in cls.grid.items():
             lo, hi, _ = cls.ranges[p]
             if not vals or not all(lo <= v <= hi for v in vals):
@@ -182,8 +197,8 @@ def register(cls: type[Effect]) -> type[Effect]:
         lo, hi, _ = cls.ranges[p]
         if p not in params or not all(lo <= a <= b <= hi for a, b in alts):
             raise TypeError(f"{what}: blind magnitudes of {p} outside its range")
-    if cls.blind and set(cls.blind) != set(params):
-        raise TypeError(f"{what}: blind magnitudes need every parameter {params}")
+    if cls.blind and set(cls.blind) != set(params) - form:
+        raise TypeError(f"{what}: blind magnitudes need every parameter {params} but its form's")
     if cls.grid is None and cls.in_library:
         host = EFFECTS.get(cls.__dict__.get("form_of", ""))
         if host is None or host.grid is None or host.part != cls.part:
@@ -279,24 +294,51 @@ class RangeNoise(Effect):
 @register
 @dataclass(frozen=True)
 class RingFiring(Effect):
-    """The 24 sonars fire one after another, so a reading was taken up to one ring
-    period ago (RHINO, a B21: 1.3 Hz, i.e. ~0.77 s per ring).  Range: 0.1-1.5 s.
+    """The 24 sonars fire in turn, so a reading was taken up to one ring period ago
+    (RHINO, a B21: 1.3 Hz, i.e. ~0.77 s per ring).  Range: 0.1-1.5 s.
     Signature: residual only while turning (and growing with turn rate),
-    the sonar's reading lags the geometry by a sonar-dependent delay."""
+    the sonar's reading lags the geometry by a sonar-dependent delay.
+
+    Its form, the firing schedule, is read from the logs (readings that repeat bit
+    for bit): ``groups`` of sonars fire together, one group every period / groups;
+    ``interleave=1`` puts sonar i (0-based) in group i mod groups, ``0`` in contiguous
+    blocks of 24 / groups; the n-th firing of a ring is group n * ``order_step`` mod
+    groups (coprime with groups, so every group fires).  The default (24 groups, 1, 1)
+    is the library's fixed sequence: sonar i fires at phase i * period / 24."""
 
     name: ClassVar[str] = "ring"
     part: ClassVar[str] = "sensing"
     in_library: ClassVar[bool] = True
-    ranges: ClassVar[dict] = {"period_s": (0.1, 2.0, "s")}
-    slots: ClassVar[dict] = {"period_s": RING_PERIOD}
+    ranges: ClassVar[dict] = {"period_s": (0.1, 2.0, "s"), "groups": (1, 24, ""), "interleave": (0, 1, ""),
+                              "order_step": (1, 23, "")}
+    slots: ClassVar[dict] = {"period_s": RING_PERIOD, "groups": RING_GROUPS, "interleave": RING_INTERLEAVE,
+                             "order_step": RING_ORDER}
+    off: ClassVar[dict] = {"groups": 24.0, "interleave": 1.0, "order_step": 1.0}
     stochastic: ClassVar[bool] = False
-    memory: ClassVar[tuple] = ("period_s",)
+    memory: ClassVar[tuple] = ("period_s",)   # the schedule alone keeps no state: only with a period
     odometry_only: ClassVar[bool] = False
     commands_determine: ClassVar[bool] = True
     grid: ClassVar[dict] = {"period_s": _lin(0.1, 2.0, 20)}
     blind: ClassVar[dict] = {"period_s": [(0.2, 1.5)]}
+    form_params: ClassVar[tuple] = ("groups", "interleave", "order_step")
     piece: ClassVar[str] = "ring_fires"
     period_s: float = 0.77
+    groups: int = 24
+    interleave: int = 1
+    order_step: int = 1
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if 24 % self.groups:
+            raise ValueError(f"ring: groups must divide 24 (1, 2, 3, 4, 6, 8, 12, 24), got {self.groups}")
+        if math.gcd(self.order_step, self.groups) != 1:
+            raise ValueError(f"ring: order_step={self.order_step} must be coprime with groups={self.groups} "
+                             "so that every group fires")
+
+    def firing_slots(self) -> np.ndarray:
+        """The firing slot (0 .. groups - 1) of each sonar: it fires at phase slot x period / groups."""
+        return np.array([pieces.ring_slot(i, 24, float(self.groups), float(self.interleave),
+                                          float(self.order_step)) for i in range(24)], dtype=np.int64)
 
 
 @register

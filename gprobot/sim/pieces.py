@@ -29,6 +29,9 @@ _SPEC_MODE = fx_.SPECULAR_MODE
 _NOISE_ABS = fx_.NOISE_ABS
 _NOISE_REL = fx_.NOISE_REL
 _RING = fx_.RING_PERIOD
+_RING_GROUPS = fx_.RING_GROUPS
+_RING_INTERLEAVE = fx_.RING_INTERLEAVE
+_RING_ORDER = fx_.RING_ORDER
 _BLIND = fx_.BLIND_MIN
 _XTALK = fx_.CROSSTALK_P
 _LATENCY = fx_.LATENCY
@@ -132,14 +135,44 @@ def beam_half_angle(rp_half, fx):
 
 # --- sensing: per sonar -----------------------------------------------------
 @numba.njit(cache=True, nogil=True)
+def ring_groups(n, groups):
+    """The number of groups the ring's slot holds, for ``n`` sonars: one that does not
+    divide n (or below 1) counts as n (one by one)."""
+    g_n = int(groups)
+    if g_n < 1 or n % g_n != 0:
+        return n
+    return g_n
+
+
+@numba.njit(cache=True, nogil=True)
+def ring_slot(i, n, groups, interleave, order_step):
+    """The firing slot of sonar ``i`` of ``n`` under the ring's schedule: its group
+    (``i mod groups`` interleaved, else ``i // (n / groups)``) is fired at slot m where
+    ``m * order_step = group (mod groups)``; with groups = n and order 1 the slot is i."""
+    g_n = ring_groups(n, groups)
+    g = i % g_n if interleave > 0.5 else i // (n // g_n)
+    k = int(order_step)
+    for m in range(g_n):
+        if (m * k) % g_n == g:
+            return m
+    return g
+
+
+@numba.njit(cache=True, nogil=True)
 def ring_fires(i, n, step, dt, fx):
     """Ring timing: whether sonar ``i`` of ``n`` takes a new reading in period ``step``
-    (sonar i fires at phase i * period / n of each ring period; one that does not fire
-    keeps its last reading)."""
+    (sonar i fires at phase slot * period / groups of each ring period, its slot from the
+    schedule, :func:`ring_slot`; the default schedule: phase i * period / n; one that does
+    not fire keeps its last reading)."""
     period = fx[_RING]
     if period > dt and step > 0:
         t = step * dt
-        phase = i * period / n
+        g_n = fx[_RING_GROUPS]
+        if g_n == n and fx[_RING_ORDER] == 1.0:
+            phase = i * period / n                  # the library's sequence (bit for bit as before)
+        else:
+            m = ring_slot(i, n, g_n, fx[_RING_INTERLEAVE], fx[_RING_ORDER])
+            phase = m * period / ring_groups(n, g_n)
         return math.floor((t - phase) / period) != math.floor((t - dt - phase) / period)
     return True
 

@@ -26,3 +26,6 @@ SIDE_LOBE_DEG = 18    # angle of the secondary lobes off the sonar's axis (deg)
 SIDE_LOBE_P = 19      # probability per ping that a wall in a side lobe shortens the reading
 ABSORB_P = 20         # echo loss probability at grazing incidence on absorbing walls
 ABSORB_PARITY = 21    # absorbing walls: the segments whose index has this parity
+RING_GROUPS = 22      # ring timing: groups of sonars fired in turn (a divisor of 24; 24 = one by one)
+RING_INTERLEAVE = 23  # 1: sonar i in group i mod groups; 0: contiguous blocks of 24 / groups
+RING_ORDER = 24       # the n-th group firing of a ring is group n * order_step mod groups
