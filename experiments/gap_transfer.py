@@ -19,9 +19,10 @@ blind validation draws them):
 
 Reported per pseudo-reality: survivals out of (runs x 10), nominal-evolved
 against corrected-evolved, Wilson 95 % intervals, a two-sided Fisher exact
-test on the pooled test runs (exact, with math.comb) and, because the 10 tests
-of one controller are not independent, an exact two-sided permutation test on
-the per-run survival counts (the evolution run is the unit of replication).
+test on the pooled test runs and, because the 10 tests of one controller are
+not independent, an exact two-sided permutation test on the per-run survival
+counts (the evolution run is the unit of replication); both from scipy.stats
+(``experiments/_common.py``).
 
     python experiments/gap_transfer.py            # full (~15 min on 2 cores)
     python experiments/gap_transfer.py --quick    # CI smoke (< 30 s)
@@ -35,12 +36,9 @@ Writes ``OUT/gap_transfer.json`` and ``OUT/gap_transfer.png`` (default figures/)
 """
 from __future__ import annotations
 
-import itertools
-import math
 import sys
 import tempfile
 import time
-from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
@@ -76,36 +74,6 @@ def realities(quick: bool, seed: int) -> list[dict]:
     for r in out:
         r["spec"] = fx.format_spec(r["effects"])
     return out
-
-
-# --------------------------------------------------------------------------- statistics
-def fisher_two_sided(a: int, b: int, c: int, d: int) -> float:
-    """Two-sided Fisher exact p for [[a, b], [c, d]]: tables no more likely than the observed one.
-
-    Exact rational arithmetic with math.comb (scipy is not installed).
-    """
-    r1, c1, n = a + b, a + c, a + b + c + d
-    den = math.comb(n, r1)
-    p = {x: Fraction(math.comb(c1, x) * math.comb(n - c1, r1 - x), den)
-         for x in range(max(0, r1 - (n - c1)), min(r1, c1) + 1)}
-    return float(sum(v for v in p.values() if v <= p[a]))
-
-
-def permutation_two_sided(x: list[int], y: list[int]) -> float:
-    """Exact two-sided permutation p for the difference of means of per-run counts.
-
-    Enumerates every split of the pooled runs (math.comb(n, len(x)) splits).
-    """
-    pooled, k = list(x) + list(y), len(x)
-    obs = abs(sum(x) / k - sum(y) / len(y))
-    hits = total = 0
-    tot = sum(pooled)
-    for idx in itertools.combinations(range(len(pooled)), k):
-        s = sum(pooled[i] for i in idx)
-        hits += abs(s / k - (tot - s) / len(y)) >= obs - 1e-12
-        total += 1
-    assert total == math.comb(len(pooled), k)
-    return hits / total
 
 
 # --------------------------------------------------------------------------- jobs (run in workers)
@@ -200,13 +168,13 @@ def judge(row: dict) -> dict:
     """
     a, b = row["nominal"], row["corrected"]
     n = a["tests"]
-    p_pool = fisher_two_sided(b["survived"], n - b["survived"], a["survived"], n - a["survived"])
-    p_run = permutation_two_sided(b["per_run_survived"], a["per_run_survived"])
+    p_pool = _common.fisher_exact(b["survived"], n - b["survived"], a["survived"], n - a["survived"])
+    p_run = _common.permutation_p(b["per_run_survived"], a["per_run_survived"])
     runs = len(a["per_run_survived"])
-    p8 = fisher_two_sided(b["runs_with_8_of_10"], runs - b["runs_with_8_of_10"],
+    p8 = _common.fisher_exact(b["runs_with_8_of_10"], runs - b["runs_with_8_of_10"],
                           a["runs_with_8_of_10"], runs - a["runs_with_8_of_10"])
     own = sum(a["own_sim_survived_per_run"])
-    p_loss = fisher_two_sided(own, n - own, a["survived"], n - a["survived"])
+    p_loss = _common.fisher_exact(own, n - own, a["survived"], n - a["survived"])
     loss = {"own_sim_survived": own, "reality_survived": a["survived"], "tests": n, "fisher_p": p_loss}
     diag_names = [e["name"] for e in row["diagnosis"]["diagnosed"]]
     better = "better" if b["survived"] > a["survived"] else "WORSE"

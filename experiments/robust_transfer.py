@@ -192,31 +192,6 @@ def task(t: dict) -> dict:
 
 
 # --------------------------------------------------------------------------- statistics
-def fisher_p(a: int, n_a: int, b: int, n_b: int) -> float:
-    from scipy.stats import fisher_exact
-    return float(fisher_exact([[a, n_a - a], [b, n_b - b]]).pvalue)
-
-
-def permutation_p(x, y) -> float:
-    """Two-sided exact permutation p of the difference of means of independent samples."""
-    from scipy.stats import permutation_test
-    x, y = np.asarray(x, float), np.asarray(y, float)
-    if np.ptp(np.concatenate([x, y])) == 0:
-        return 1.0
-    return float(permutation_test((x, y), lambda a, b: np.mean(a) - np.mean(b), n_resamples=100_000,
-                                  alternative="two-sided").pvalue)
-
-
-def paired_p(d) -> float:
-    """Two-sided sign-flip permutation p of the mean of paired differences (exact for few pairs)."""
-    from scipy.stats import permutation_test
-    d = np.asarray(d, float)
-    if not np.any(d):
-        return 1.0
-    return float(permutation_test((d,), np.mean, permutation_type="samples", n_resamples=100_000,
-                                  alternative="two-sided").pvalue)
-
-
 def cell(runs: list[list[bool]]) -> dict:
     per_run = [int(sum(r)) for r in runs]
     k, n = sum(per_run), TEST_RUNS * len(per_run)
@@ -246,15 +221,16 @@ def summarise(reals: list[dict], diags: dict, runs: dict, st: dict) -> dict:
                "verdict": diags[r["key"]]["verdict"], "diagnosed": diags[r["key"]]["spec"]}
         for m in METHODS[1:]:
             b = by[m]["cells"][r["key"]]
-            row[m] = {"fisher_p_pooled": fisher_p(b["survived"], b["tests"], a["survived"], a["tests"]),
-                      "permutation_p_per_run": permutation_p(b["per_run_survived"], a["per_run_survived"]),
+            row[m] = {"fisher_p_pooled": _common.fisher_exact(b["survived"], b["tests"] - b["survived"],
+                                                       a["survived"], a["tests"] - a["survived"]),
+                      "permutation_p_per_run": _common.permutation_p(b["per_run_survived"], a["per_run_survived"]),
                       "difference": (b["survived"] - a["survived"]) / a["tests"]}
         tests.append(row)
     across = {}
     for m in METHODS[1:]:
         d = [(by[m]["cells"][r["key"]]["survived"] - nom["cells"][r["key"]]["survived"]) / nom["cells"][r["key"]]["tests"]
              for r in reals]
-        across[m] = {"mean_difference_in_survival_share": float(np.mean(d)), "paired_permutation_p": paired_p(d),
+        across[m] = {"mean_difference_in_survival_share": float(np.mean(d)), "paired_permutation_p": _common.paired_p(d),
                      "realities_better": int(sum(x > 0 for x in d)), "realities_worse": int(sum(x < 0 for x in d))}
     return {"table": table, "per_reality": tests, "across_realities": across}
 

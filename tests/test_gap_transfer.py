@@ -13,26 +13,26 @@ import experiment_scripts  # noqa: E402  (tests/: the experiments' module loader
 SCRIPT = experiment_scripts.EXPERIMENTS / "gap_transfer.py"
 
 
-def _module():
-    return experiment_scripts.load("gap_transfer")
-
-
 def test_fisher_matches_known_values():
-    gt = _module()
+    c = experiment_scripts.load("_common")
     # Fisher's tea-tasting table: two-sided p = 34/70
-    assert gt.fisher_two_sided(3, 1, 1, 3) == pytest.approx(34 / 70)
-    assert gt.fisher_two_sided(10, 0, 0, 10) == pytest.approx(2 / 184756)
-    assert gt.fisher_two_sided(5, 5, 5, 5) == pytest.approx(1.0)
+    assert c.fisher_exact(3, 1, 1, 3) == pytest.approx(34 / 70)
+    assert c.fisher_exact(10, 0, 0, 10) == pytest.approx(2 / 184756)
+    assert c.fisher_exact(5, 5, 5, 5) == pytest.approx(1.0)
     # symmetric in the swap of the two rows
-    assert gt.fisher_two_sided(7, 13, 15, 5) == pytest.approx(gt.fisher_two_sided(15, 5, 7, 13))
+    assert c.fisher_exact(7, 13, 15, 5) == pytest.approx(c.fisher_exact(15, 5, 7, 13))
 
 
 def test_permutation_test_exact_values():
-    gt = _module()
+    c = experiment_scripts.load("_common")
     # complete separation of 3 vs 3 runs: 2 of the C(6,3) = 20 splits are as extreme
-    assert gt.permutation_two_sided([10, 10, 10], [0, 0, 0]) == pytest.approx(2 / 20)
-    assert gt.permutation_two_sided([4, 4], [4, 4]) == 1.0
-    assert gt.permutation_two_sided([9, 8, 10, 7], [1, 0, 2, 3]) == pytest.approx(2 / 70)
+    assert c.permutation_p([10, 10, 10], [0, 0, 0]) == pytest.approx(2 / 20)
+    assert c.permutation_p([4, 4], [4, 4]) == 1.0
+    assert c.permutation_p([9, 8, 10, 7], [1, 0, 2, 3]) == pytest.approx(2 / 70)
+    # 4 + 4 runs with a mean difference of 2: as large in 10 of the C(8,4) = 70 splits
+    assert c.permutation_p([3, 5, 4, 6], [2, 4, 3, 1]) == pytest.approx(10 / 70)
+    # sign flips of 3 paired differences, all positive: 2 of the 8 sign patterns are as extreme
+    assert c.paired_p([1.0, 2.0, 3.0]) == pytest.approx(2 / 8)
 
 
 def _run(out: Path, workers: int, cache: Path | None = None) -> dict:
