@@ -299,7 +299,8 @@ def test_a_schedule_fires_its_groups_together_and_in_order():
 
 
 def test_bad_schedules_are_usage_errors():
-    for bad in ("ring:groups=5", "ring:groups=12,order_step=4", "ring:interleave=2", "ring:groups=0"):
+    for bad in ("ring:groups=5", "ring:groups=12,order_step=4", "ring:interleave=2", "ring:groups=0",
+                "specular:soft_deg=-1", "specular:soft_deg=20"):
         with pytest.raises(UsageError):
             effects.parse_spec(bad)
 
@@ -319,15 +320,43 @@ def test_the_memo_is_exact_with_a_schedule():
     assert not np.array_equal(plain.survival_s, x.survival_s) or not np.array_equal(plain.raw_case, x.raw_case)
 
 
-def test_the_diagnosis_maps_a_read_schedule_onto_the_rings_form():
-    from gprobot.gap.fit import ring_form
-    for g, i, k in _schedules():
-        ring = effects.RingFiring(period_s=1.0, groups=g, interleave=i, order_step=k)
-        slots = ring.firing_slots()
-        order = [[s + 1 for s in range(24) if slots[s] == m] for m in range(g)]
-        for turn in (0, g // 2):                      # the logs show the order from any phase
-            form = ring_form(order[turn:] + order[:turn])
-            assert form is not None, (g, i, k)
-            assert list(effects.RingFiring(period_s=1.0, **form).firing_slots()) == list(slots), (g, i, k)
-    assert ring_form([[1, 2], [3, 4]] + [[s] for s in range(5, 25)]) is None     # not a form of the ring
-    assert ring_form([[s] for s in range(1, 25)]) == {"groups": 24, "interleave": 1, "order_step": 1}
+def test_the_diagnosis_tries_every_distinct_schedule_once():
+    from gprobot.gap.fit import ring_forms
+    forms = ring_forms()
+    assert forms[0] == {"groups": 24, "interleave": 1, "order_step": 1}      # the library's first
+    patterns = [tuple(effects.RingFiring(period_s=1.0, **f).firing_slots()) + (f["groups"],) for f in forms]
+    assert len(set(patterns)) == len(patterns)                                 # no two fire alike
+    every = {tuple(effects.RingFiring(period_s=1.0, groups=g, interleave=i, order_step=k).firing_slots()) + (g,)
+             for g, i, k in _schedules()}
+    assert every == set(patterns)                                              # and none is missing
+
+
+# --- the specular loss's shape (its form) ------------------------------------------------------
+def test_a_hard_specular_cut_is_unchanged_and_a_soft_one_ramps():
+    hard = effects.parse_spec("specular:critical_deg=25")
+    assert effects.format_spec(hard) == "specular:critical_deg=25,multipath=0"      # spec as before
+    assert np.array_equal(effects.pack(hard), effects.pack(effects.parse_spec("specular:critical_deg=25,soft_deg=0")))
+    soft = effects.pack(effects.parse_spec("specular:critical_deg=25,soft_deg=4"))
+    from gprobot.sim import pieces
+    th = np.degrees([pieces.specular_threshold(soft, k) for k in range(4000)])
+    # each ray's critical angle is logistic around 25 deg with scale 4: the share lost at a is
+    # 1 / (1 + exp(-(a - 25) / 4))
+    for a in (17.0, 25.0, 33.0):
+        assert (th < a).mean() == pytest.approx(1.0 / (1.0 + np.exp(-(a - 25.0) / 4.0)), abs=0.03)
+    assert np.array_equal(th, np.degrees([pieces.specular_threshold(soft, k) for k in range(4000)]))  # keyed
+    t_hard = Simulator("corridor", cases=1, robot=_short(), effects="specular:critical_deg=25").trajectory(PROG, 0)
+    t_soft = Simulator("corridor", cases=1, robot=_short(), effects="specular:critical_deg=25,soft_deg=4").trajectory(PROG, 0)
+    k = min(len(t_hard.sonar), len(t_soft.sonar))
+    assert not np.array_equal(t_hard.sonar[:k], t_soft.sonar[:k])
+
+
+def test_the_memo_is_exact_with_a_soft_specular_loss():
+    from gprobot import evolve
+    from gprobot.config import RobotConfig
+    pop = evolve.ramped_half_and_half(evolve.make_rng(5), 40, 2, 6)
+    spec = "specular:critical_deg=22,soft_deg=3,multipath=1"
+    a = Simulator("corridor", 2, robot=RobotConfig(time_limit_s=40.0), effects=spec, seed=4, memo=False)
+    b = Simulator("corridor", 2, robot=RobotConfig(time_limit_s=40.0), effects=spec, seed=4, memo=True)
+    x, y = a.evaluate_cases(pop), b.evaluate_cases(pop)
+    for name in ("survival_s", "rotation_sum_rad", "reason", "raw_case"):
+        assert np.array_equal(getattr(x, name), getattr(y, name)), name

@@ -108,7 +108,7 @@ def test_ring_groups_are_read_from_the_logs(tmp):
 def test_a_ring_schedule_read_from_the_logs_is_what_the_simulator_fires(tmp):
     """Contiguous blocks of 4 sonars, fired in the order 0, 5, 4, 3, 2, 1: the diagnosis names
     that schedule in its spec, and the simulator with it repeats readings where the logs do."""
-    d = _foreign(tmp, "fring6", "ring:period_s=0.6,groups=6,interleave=0,order_step=5")
+    d = _foreign(tmp, "fring6", "ring:period_s=0.66,groups=6,interleave=0,order_step=5")
     doc = diagnosis.diagnose([d]).doc
     e = doc["effects"][0]
     assert e["name"] == "ring" and e["spec"].endswith(",groups=6,interleave=0,order_step=5"), e["spec"]

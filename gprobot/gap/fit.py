@@ -338,32 +338,57 @@ def ring_period_hint(ls: replay.LogSet) -> float | None:
     return float(np.median(est))
 
 
-def ring_form(groups_in_firing_order: Sequence[Sequence[int]], n: int = 24) -> dict | None:
-    """The ring effect's form (``groups``, ``interleave``, ``order_step``) of a firing
-    schedule read from the logs (groups of sonars numbered 1-n, in firing order around
-    the ring period, :func:`replay.ring_schedule`), or None when the schedule is not one
-    of the forms the effect can take (then only the period is used).
+def ring_forms(n: int = 24) -> list:
+    """Every form of the ring (groups, interleave, order_step), the library's first; forms
+    that fire alike (interleave with 1 or n groups) are listed once."""
+    out = [{"groups": n, "interleave": 1, "order_step": 1}]
+    for g in sorted(d for d in range(1, n + 1) if n % d == 0):
+        for inter in ((1,) if g in (1, n) else (1, 0)):
+            for k in range(1, max(g, 2)):
+                f = {"groups": g, "interleave": inter, "order_step": k}
+                if math.gcd(k, g) == 1 and f not in out:
+                    out.append(f)
+    return out
 
-    The groups must be the interleaved (sonar i in group i mod G) or the contiguous
-    (blocks of n / G) partition of the sonars; the order, started at the group of sonar
-    1 (the simulator's phase 0), must step by a constant ``order_step`` modulo G.
+
+def fit_ring_schedule(ls: replay.LogSet, sim: np.ndarray, period_s: float, rows=None,
+                      min_change_m: float = 0.03) -> tuple[dict, float, float]:
+    """The ring form whose firings best match the logs: ``(form, agreement, library's)``.
+
+    Where the simulator without ring timing (``sim``, one row per step) says a reading
+    changes by more than ``min_change_m`` (both ends echoes), the logged reading changes
+    exactly when its sonar fired (an unfired one repeats bit for bit).  Each form of
+    :func:`ring_forms` predicts which sonars fire in which step (``pieces.ring_fires``'s
+    rule, the simulator's); the agreement is the share of those (step, sonar) pairs it
+    gets right.  Groups that fire within one control period look like one group in the
+    logs, so this fits the schedule rather than reading its groups off one by one.
     """
-    groups = [sorted(int(i) - 1 for i in g) for g in groups_in_firing_order]
-    g_n = len(groups)
-    if g_n < 1 or n % g_n or sorted(i for g in groups for i in g) != list(range(n)):
-        return None
-    for interleave in (1, 0):
-        index = (lambda i: i % g_n) if interleave else (lambda i: i // (n // g_n))
-        ids = [index(g[0]) for g in groups]
-        if any(index(i) != gi for g, gi in zip(groups, ids) for i in g) or len(set(ids)) != g_n:
-            continue
-        start = ids.index(0)
-        seq = ids[start:] + ids[:start]
-        step = seq[1] if g_n > 1 else 1
-        if math.gcd(step, g_n) != 1 or any(seq[m] != (m * step) % g_n for m in range(g_n)):
-            return None
-        return {"groups": g_n, "interleave": interleave, "order_step": step}
-    return None
+    dt = ls.robot.control_period_s
+    maxr = ls.robot.sonar_limit_m
+    n = ls.sonar.shape[1]
+    same = np.zeros(len(ls.steps), dtype=bool)
+    same[1:] = ls.log_of[1:] == ls.log_of[:-1]
+    if rows is not None:
+        keep = np.zeros(len(ls.steps), dtype=bool)
+        keep[rows] = True
+        same &= keep
+    k = np.flatnonzero(same)
+    L0, L1, S0, S1 = ls.sonar[k - 1], ls.sonar[k], sim[k - 1], sim[k]
+    inf = (np.abs(S1 - S0) > min_change_m) & (S1 < maxr - 1e-6) & (S0 < maxr - 1e-6) & \
+        (L1 < maxr - 1e-6) & (L0 < maxr - 1e-6)
+    changed = (L1 != L0)[inf]
+    idx = np.empty(ls.sonar.shape, dtype=np.int64)
+    best, lib = None, 0.0
+    for form in ring_forms(n):
+        timing = fx_mod.pack((fx_mod.RingFiring(period_s=period_s, **form),))
+        replay.timing_index(ls.steps, ls.starts, timing, dt, n, idx)      # the kernel's firing rule
+        fires = idx[k] == k[:, None]
+        a = float((fires[inf] == changed).mean()) if changed.size else 0.0
+        if best is None:
+            lib = a
+        if best is None or a > best[1] + 1e-9:
+            best = (form, a)
+    return best[0], best[1], lib
 
 
 class SensingData(PartData):
@@ -425,25 +450,30 @@ class SensingData(PartData):
         train = list(range(self.n_logs)) if train is None else list(train)
         every = np.arange(len(self.ls.steps))
         best, best_nll = None, np.inf
+        at_steps = None
         for t0 in [None] + list(np.arange(8) * gi / 8):
             P = self.ls.poses if t0 is None else replay.fire_poses(self.ls, gi, float(t0))
             base = replay.predict_sonar_at(self.ls, f, every, P)
+            at_steps = base if t0 is None else at_steps
             S = replay.gather_observed(self.ls, base)[self.rows]
             ev = self.evaluate_prediction(S, f[fx_mod.NOISE_ABS], f[fx_mod.NOISE_REL])
             nll = float(ev[0, train].sum())
             if nll < best_nll:
                 best, best_nll = (t0, ev, S), nll
         t0, ev, S_best = best
-        # the schedule as the ring effect's form, so the corrected simulator fires the same way
-        form = ring_form(sc["groups_in_firing_order"], len(self.ls.bearings)) or {}
-        eff = fx_mod.EFFECTS["ring"](period_s=float(min(max(sc["cycle_s"], 0.1), 2.0)), **form)
-        # "groups" is the ring's form parameter: only when the schedule is one of its forms
-        n_key = "groups" if form else "groups_read"
-        vals = {"period_s": round(float(sc["cycle_s"]), 6), n_key: int(sc["n_groups"]),
+        # the schedule as the ring effect's form, so the corrected simulator fires the same way:
+        # the form whose firings match the logged repeats best (on train), if it beats the
+        # library's sequence; else the groups as read, when they are one of the forms
+        period = float(min(max(sc["cycle_s"], 0.1), 2.0))
+        form, agree, agree_lib = fit_ring_schedule(self.ls, at_steps, period, self.ls.rows(train))
+        eff = fx_mod.EFFECTS["ring"](period_s=period, **form)
+        own = eff.spec() != fx_mod.RingFiring(period_s=period).spec()
+        vals = {"period_s": round(float(sc["cycle_s"]), 6), "groups": int(sc["n_groups"]),
                 "group_interval_s": round(gi, 6)}
-        unc = {"period_s": 0.5 * self.ls.robot.control_period_s, n_key: 0.0, "group_interval_s": 0.0}
-        own = bool(form) and eff.spec() != fx_mod.RingFiring(period_s=eff.period_s).spec()
+        unc = {"period_s": 0.5 * self.ls.robot.control_period_s, "groups": 0.0, "group_interval_s": 0.0}
         if own:         # not the library's sequence: say which (what tells schedules apart only)
+            vals["groups"] = form["groups"]
+            vals["group_interval_s"] = round(period / form["groups"], 6)
             if 1 < form["groups"] < len(self.ls.bearings):
                 vals["interleave"], unc["interleave"] = form["interleave"], 0.0
             if form["groups"] > 2:
@@ -453,7 +483,9 @@ class SensingData(PartData):
         fit.form = {"schedule": "read from the logs", "groups_in_firing_order": sc["groups_in_firing_order"],
                     "sensed_at": "the step's pose" if t0 is None else f"the group's firing, phase {t0:.3f} s"}
         if own:
-            fit.form["simulator_form"] = {k: int(v) for k, v in form.items()}
+            fit.form["simulator_form"] = {**{k: int(v) for k, v in form.items()},
+                                          "firing_agreement": round(agree, 4),
+                                          "library_sequence_agreement": round(agree_lib, 4)}
         return [fit]
 
     def _stale_variant(self, f, train) -> list:

@@ -26,6 +26,7 @@ from .raycast import cast_ray, incidence_rad
 
 _SPEC_ANGLE = fx_.SPECULAR_ANGLE
 _SPEC_MODE = fx_.SPECULAR_MODE
+_SPEC_SOFT = fx_.SPECULAR_SOFT
 _NOISE_ABS = fx_.NOISE_ABS
 _NOISE_REL = fx_.NOISE_REL
 _RING = fx_.RING_PERIOD
@@ -87,11 +88,27 @@ def blind_ray(t, fx):
 
 
 @numba.njit(cache=True, nogil=True)
-def specular_ray(world, px, py, dx, dy, t, seg, max_t, fx):
-    """Specular loss and multipath on a first hit (t, seg): the range reported
-    (``max_t`` = no echo)."""
+def specular_threshold(fx, key):
+    """The critical angle (rad) of ray ``key`` (64 x sonar + ray): the slot's, or with a soft
+    loss (``soft_deg`` > 0) the slot's plus soft x logit(u), u keyed by the ray alone, so the
+    share of rays that lose an echo at incidence a is the logistic 1 / (1 + exp(-(a - crit) / soft))
+    and each ray keeps its threshold from step to step (the replays and the memo see the same)."""
     crit = fx[_SPEC_ANGLE]
-    if crit >= 0.5 * math.pi or incidence_rad(world, seg, dx, dy) <= crit:
+    soft = fx[_SPEC_SOFT]
+    if soft > 0.0 and crit < 0.5 * math.pi:
+        u = hash_uniform(0, key, 0, 0, 17)
+        crit += soft * math.log(u / (1.0 - u))
+    return crit
+
+
+@numba.njit(cache=True, nogil=True)
+def specular_ray(world, px, py, dx, dy, t, seg, max_t, fx, key=0):
+    """Specular loss and multipath on a first hit (t, seg) of ray ``key``: the range reported
+    (``max_t`` = no echo); the critical angle is :func:`specular_threshold`'s."""
+    if fx[_SPEC_ANGLE] >= 0.5 * math.pi:
+        return t
+    crit = fx[_SPEC_ANGLE] if fx[_SPEC_SOFT] == 0.0 else specular_threshold(fx, key)
+    if incidence_rad(world, seg, dx, dy) <= crit:
         return t
     if fx[_SPEC_MODE] < 0.5:
         return max_t                   # specular: the echo leaves and never returns
