@@ -1,4 +1,4 @@
-"""Blind validation of the gap diagnosis (issue 6, item 7).
+"""Blind validation of the gap diagnosis (docs/gap.md).
 
 Many pseudo-realities are drawn blind - every library effect alone at several
 magnitudes, pairs of effects, a null pseudo-reality, and sonar cross-talk

@@ -1,4 +1,4 @@
-"""Validation of the learned effect (issue 14, item 4).
+"""Validation of the learned effect (docs/learned.md).
 
 Out-of-library pseudo-realities from both generators of the diagnosis's blind
 validation - the foreign generator (cross-talk, a dead sonar, side-lobe echoes,
@@ -42,10 +42,7 @@ sys.path.insert(0, str(ROOT))
 from gprobot.gap import diagnosis, recorder, truth  # noqa: E402  (the scorer may read the truth)
 from gprobot.sim import effects as fx  # noqa: E402
 
-PROGS = ["(IFLTE FR FL TL TR)",
-         "(IFLTE FM MSD (IFLTE FR FL TL TR) (IFLTE BR EDG TR (IFLTE FR EDG TL RHALT)))",
-         "(IFLTE FL EDG TR (IFLTE FR EDG TL RHALT))",
-         "(IFLTE BL FL FL TL)"]
+from gap_blind_validation import PROGS  # noqa: E402  (the blind validation's four controllers)
 
 FOREIGN_OUTSIDE = ("crosstalk:p=0.25", "crosstalk:p=0.4",
                    "dead_sonar:index=16,stuck_m=0.6", "dead_sonar:index=8,stuck_m=0",

@@ -1,6 +1,6 @@
 """A plain, recursive, pure-Python evaluator of programs: used ONLY by the tests.
 
-It is written from the spec (``shared/spec/b21.md``, "Terminals" and
+It is written from the spec (``docs/conventions.md``, "Terminals" and
 "Functions"), independently of the compiled ``gprobot.interpreter.execute``,
 so that the two can be compared on random trees.  It is slow and recursive on
 purpose (short and obviously right); it is not part of the package and nothing

@@ -1,4 +1,4 @@
-"""Simulator presets (``--sim``) and the calibration experiment (issue 15 item 3, docs/calibration.md)."""
+"""Simulator presets (``--sim``) and the calibration experiment (docs/calibration.md)."""
 from __future__ import annotations
 
 import argparse

@@ -1,4 +1,4 @@
-"""The foreign pseudo-reality generator (issue 9, item 6): independence, format, physics."""
+"""The foreign pseudo-reality generator (docs/foreign.md): independence, format, physics."""
 from __future__ import annotations
 
 import ast
@@ -66,7 +66,7 @@ def test_import_checker_catches_what_it_should():
 
 
 def test_constants_match_the_spec_numbers():
-    # written down again from shared/spec/b21.md: sonar 12 at +7.5 deg, 13 at -7.5, 6 at +97.5, 18 at -82.5
+    # written down again from the B21 spec (docs/conventions.md): sonar 12 at +7.5 deg, 13 at -7.5, 6 at +97.5, 18 at -82.5
     for k, deg in ((1, 172.5), (6, 97.5), (12, 7.5), (13, -7.5), (18, -82.5)):
         assert math.isclose(C.sonar_bearing_rad(k), deg * C.DEG)
     assert C.SONAR_MAX_M == 5.267 and C.SUBSTEPS_PER_PERIOD * C.SUBSTEP_S == pytest.approx(C.CONTROL_PERIOD_S)

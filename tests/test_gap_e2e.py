@@ -1,4 +1,4 @@
-"""End to end (issue 9, item 7): logs written by the B21 bridge driving the emulated B21r, in
+"""End to end (docs/gap.md): logs written by the B21 bridge driving the emulated B21r, in
 lockstep in this process (the path of ``gprobot run --port emulate://``), then diagnosed.
 
 Without an effect the only gap is the real timing difference between the base's sonar schedule

@@ -1,4 +1,4 @@
-"""Gap diagnosis on physics it did not write (issue 9): practical significance, nominal bands,
+"""Gap diagnosis on physics it did not write (docs/gap.md): practical significance, nominal bands,
 baseline mismatch, odometry as a nuisance, structure from the data, one ranking, end to end."""
 from pathlib import Path
 

@@ -1,4 +1,4 @@
-"""The learned effect (issue 14): its file, its kernel pieces, its fit from logs, the fallback."""
+"""The learned effect (docs/learned.md): its file, its kernel pieces, its fit from logs, the fallback."""
 import json
 
 import numpy as np

@@ -1,4 +1,4 @@
-"""Robust evaluation across simulator configurations (gprobot/robust.py, issue 15)."""
+"""Robust evaluation across simulator configurations (gprobot/robust.py, docs/robust.md)."""
 import json
 import sys
 from pathlib import Path

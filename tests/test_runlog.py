@@ -1,4 +1,4 @@
-"""Run log format v1 (shared/spec/runlog.md): writer and reader."""
+"""Run log format v1 (docs/runlog.md): writer and reader."""
 from __future__ import annotations
 
 import json
