@@ -305,16 +305,22 @@ def test_bad_schedules_are_usage_errors():
             effects.parse_spec(bad)
 
 
-def test_the_memo_is_exact_with_a_schedule():
+def _memo_on_and_off(spec, pop_seed):
+    """A random population of 40 in 2 cases of 40 s with the memo off and on: bit for bit the same.
+    Returns the population and the memo-off result."""
     from gprobot import evolve
     from gprobot.config import RobotConfig
-    pop = evolve.ramped_half_and_half(evolve.make_rng(3), 40, 2, 6)
-    spec = "ring:period_s=0.66,groups=6,interleave=0,order_step=5;noise:sigma_m=0.01"
-    a = Simulator("corridor", 2, robot=RobotConfig(time_limit_s=40.0), effects=spec, seed=4, memo=False)
-    b = Simulator("corridor", 2, robot=RobotConfig(time_limit_s=40.0), effects=spec, seed=4, memo=True)
-    x, y = a.evaluate_cases(pop), b.evaluate_cases(pop)
+    pop = evolve.ramped_half_and_half(evolve.make_rng(pop_seed), 40, 2, 6)
+    x, y = (Simulator("corridor", 2, robot=RobotConfig(time_limit_s=40.0), effects=spec, seed=4,
+                      memo=memo).evaluate_cases(pop) for memo in (False, True))
     for name in ("survival_s", "rotation_sum_rad", "reason", "raw_case"):
         assert np.array_equal(getattr(x, name), getattr(y, name)), name
+    return pop, x
+
+
+def test_the_memo_is_exact_with_a_schedule():
+    from gprobot.config import RobotConfig
+    pop, x = _memo_on_and_off("ring:period_s=0.66,groups=6,interleave=0,order_step=5;noise:sigma_m=0.01", 3)
     plain = Simulator("corridor", 2, robot=RobotConfig(time_limit_s=40.0), effects="ring:period_s=0.66;noise:sigma_m=0.01",
                       seed=4, memo=False).evaluate_cases(pop)
     assert not np.array_equal(plain.survival_s, x.survival_s) or not np.array_equal(plain.raw_case, x.raw_case)
@@ -351,12 +357,4 @@ def test_a_hard_specular_cut_is_unchanged_and_a_soft_one_ramps():
 
 
 def test_the_memo_is_exact_with_a_soft_specular_loss():
-    from gprobot import evolve
-    from gprobot.config import RobotConfig
-    pop = evolve.ramped_half_and_half(evolve.make_rng(5), 40, 2, 6)
-    spec = "specular:critical_deg=22,soft_deg=3,multipath=1"
-    a = Simulator("corridor", 2, robot=RobotConfig(time_limit_s=40.0), effects=spec, seed=4, memo=False)
-    b = Simulator("corridor", 2, robot=RobotConfig(time_limit_s=40.0), effects=spec, seed=4, memo=True)
-    x, y = a.evaluate_cases(pop), b.evaluate_cases(pop)
-    for name in ("survival_s", "rotation_sum_rad", "reason", "raw_case"):
-        assert np.array_equal(getattr(x, name), getattr(y, name)), name
+    _memo_on_and_off("specular:critical_deg=22,soft_deg=3,multipath=1", 5)
