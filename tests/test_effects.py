@@ -6,7 +6,7 @@ import pytest
 
 from gprobot.errors import UsageError
 from gprobot.sim import effects
-from gprobot.sim import kernel
+from gprobot.sim import kernel, pieces
 from gprobot.sim.simulator import Simulator
 
 PROG = "(IFLTE FR FL TL TR)"
@@ -102,11 +102,11 @@ def test_memoryless_and_stripping_follow_the_flags():
     with_memory = {"noise", "crosstalk", "ring", "latency", "accel", "sonar_lag", "side_lobe", "absorption"}
     for name, cls in effects.EFFECTS.items():
         fx = effects.pack((cls(),))
-        assert effects.memoryless(fx) == (name not in with_memory) == bool(kernel.memoryless(fx)), name
+        assert bool(kernel.memoryless(fx)) == (name not in with_memory), name
         assert np.array_equal(effects.strip_stochastic(fx), effects.NOMINAL) == \
             (name in ("noise", "crosstalk", "side_lobe", "absorption"))
     decaying = effects.pack(effects.parse_spec("speed:scale=1,decay_per_min=0.05"))
-    assert not effects.memoryless(decaying) and not kernel.memoryless(decaying)
+    assert not kernel.memoryless(decaying)
     # a longer vector (an extension riding at its end) is read by slot, untouched
     fx = np.concatenate([effects.pack(effects.parse_spec("latency:latency_s=0.3")), [7.0, 8.0]])
     assert not kernel.memoryless(fx) and effects.strip_stochastic(fx)[-2:].tolist() == [7.0, 8.0]
@@ -155,7 +155,7 @@ def test_ring_readings_are_stale_copies():
     # with a 1 s ring at 10 Hz, each sonar refreshes once in ten periods
     same = (np.diff(t.sonar, axis=0) == 0).mean()
     assert same > 0.85
-    assert kernel.latency_steps(effects.pack(effects.parse_spec("latency:latency_s=0.3")), 0.1) == 3
+    assert pieces.latency_steps(effects.pack(effects.parse_spec("latency:latency_s=0.3")), 0.1) == 3
 
 
 def _short():

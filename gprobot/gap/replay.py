@@ -143,7 +143,7 @@ def decide_rows(codes, spans, offsets, prog_of, sonar, prev_turn, turn_rate, out
 def actuate_logged(cmd, starts, rp, fx, out):
     """The velocities (w, v) the base executes under the logged commands, per log."""
     dt = rp[kernel.RP_DT]
-    q = kernel.latency_steps(fx, dt) + 1
+    q = pieces.latency_steps(fx, dt) + 1
     for j in range(starts.shape[0] - 1):
         queue = np.zeros((q, 2))
         act = np.zeros(2)

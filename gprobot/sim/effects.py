@@ -673,12 +673,6 @@ for _a in (MEMORY_SLOTS, STOCHASTIC_SLOTS):
     _a.setflags(write=False)
 
 
-def memoryless(fx: np.ndarray) -> bool:
-    """True when no stochastic effect and no effect with memory is on (Python side of
-    the compiled ``kernel.memoryless``)."""
-    return bool(np.all(fx[MEMORY_SLOTS] == NOMINAL[MEMORY_SLOTS]))
-
-
 def strip_stochastic(fx: np.ndarray) -> np.ndarray:
     """A copy of ``fx`` with every stochastic effect off (noise, cross-talk)."""
     f = np.array(fx, dtype=np.float64, copy=True)

@@ -160,9 +160,6 @@ def in_contact(world, x, y, radius):
 
 
 # --- actuation and motion -------------------------------------------------
-latency_steps = pieces.latency_steps     # noqa: F401 (kernel.latency_steps: the queue length - 1)
-
-
 @numba.njit(cache=True, nogil=True)
 def actuate(cmd_turn, cmd_speed, step, rp, fx, queue, act):
     """Turn this period's command into the velocities the base executes.
@@ -318,7 +315,7 @@ def run_case(codes, spans, start, size, world, pose0, rp, bearings, fx, seed, ca
     scratch = np.zeros(2 * bearings.shape[0])
     frames = np.empty(size + 1, dtype=np.int64)
     saved = np.empty(size + 1)
-    queue = np.zeros((latency_steps(fx, dt) + 1, 2))
+    queue = np.zeros((pieces.latency_steps(fx, dt) + 1, 2))
     act = np.zeros(2)
     act[1] = initial_velocity(rp, fx)
     odo_w, odo_v = pieces.odometry_scales(fx)

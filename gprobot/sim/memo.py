@@ -41,7 +41,7 @@ import numpy as np
 from numba import prange
 
 from .. import interpreter
-from . import kernel
+from . import kernel, pieces
 from ..fitness import case_raw_fitness
 
 ALIVE = -1
@@ -251,7 +251,7 @@ def memo_case(codes, spans, offsets, lo, world, pose0, rp, bearings, fx, seed, c
     scratch = np.zeros(2 * nb)
     sonar = np.empty(nb)
     rbuf = np.empty(N_RED)
-    q = kernel.latency_steps(fx, dt) + 1
+    q = pieces.latency_steps(fx, dt) + 1
     queue = np.zeros((q, 2))
     act = np.zeros(2)
     pose = np.empty(3)
@@ -349,7 +349,7 @@ def aux_width(fx: np.ndarray, rp: np.ndarray, n_sonars: int) -> int:
     the 24 readings, and the held ones with sonar lag)."""
     if kernel.memoryless(fx):
         return 0
-    q = kernel.latency_steps(fx, rp[kernel.RP_DT]) + 1
+    q = pieces.latency_steps(fx, rp[kernel.RP_DT]) + 1
     return 2 + 2 * q + kernel.sense_state_width(fx, n_sonars)
 
 

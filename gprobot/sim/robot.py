@@ -46,7 +46,7 @@ class SimRobot:
         self._rays = kernel.ray_table(self.bearings, self.rp, self.fx)
         self._readings = np.empty(len(self.bearings))
         self._scratch = kernel.sense_scratch(len(self.bearings))
-        self._queue = np.zeros((kernel.latency_steps(self.fx, self.robot.control_period_s) + 1, 2))
+        self._queue = np.zeros((pieces.latency_steps(self.fx, self.robot.control_period_s) + 1, 2))
         self._act = np.zeros(2)
         self._act[1] = kernel.initial_velocity(self.rp, self.fx)
         self._step = 0
