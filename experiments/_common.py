@@ -315,20 +315,9 @@ def environment_info() -> dict:
 def write_json(path: Path, doc: dict) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     doc = {"schema": 1, **doc, "environment": environment_info(), "code_fingerprint": code_fingerprint()}
-    path.write_text(json.dumps(doc, indent=1, default=_json_default) + "\n")
+    from gprobot.runner import json_default
+    path.write_text(json.dumps(doc, indent=1, default=json_default) + "\n")
     return path
-
-
-def _json_default(o):
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON-able: {type(o).__name__}")
 
 
 def command_line() -> str:

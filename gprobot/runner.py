@@ -57,7 +57,7 @@ class JsonStore:
     suffix = ".json"
 
     def save(self, path: Path, result: Any) -> None:
-        _atomic_write(path, json.dumps(result, default=_json_default).encode())
+        _atomic_write(path, json.dumps(result, default=json_default).encode())
 
     def load(self, path: Path) -> Any:
         return json.loads(path.read_text())
@@ -92,7 +92,8 @@ def _atomic_write(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def _json_default(o):
+def json_default(o):
+    """``json.dumps(default=...)`` for the numpy scalars and arrays and the paths in tasks and results."""
     import numpy as np
     if isinstance(o, np.integer):
         return int(o)
@@ -107,7 +108,7 @@ def _json_default(o):
 
 def task_key(task: Task) -> str:
     """A name for a task made from its inputs only: sha256 (16 hex) of its canonical JSON."""
-    text = json.dumps(task, sort_keys=True, separators=(",", ":"), default=_json_default)
+    text = json.dumps(task, sort_keys=True, separators=(",", ":"), default=json_default)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -122,7 +123,7 @@ class TaskFailure:
     traceback: str = ""
 
     def line(self) -> str:
-        return f"{self.key} {json.dumps(self.task, sort_keys=True, default=_json_default)}: {self.error}"
+        return f"{self.key} {json.dumps(self.task, sort_keys=True, default=json_default)}: {self.error}"
 
 
 class TasksFailed(GprobotError):
