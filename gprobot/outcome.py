@@ -21,3 +21,8 @@ GUARD_REASONS = (SONAR_ABORT, BUMP, WATCHDOG, LINK_LOST, OPERATOR, ERROR)
 
 #: set by a run-log reader only
 INCOMPLETE = "incomplete"
+
+#: ends that say nothing about the controller's behaviour: the run was cut short from outside
+#: (a guard's watchdog, the link, the operator, an error, a log that stops).  A comparison with
+#: the simulator treats such a run as censored at its stop and compares both up to then.
+CENSORING = (WATCHDOG, LINK_LOST, OPERATOR, ERROR, INCOMPLETE)

@@ -38,7 +38,9 @@ def _beh_summary(b: replay.Behaviour) -> dict:
             "rank_correlation": spearman(b.sim_survival_s, b.log_survival_s),
             "paths_part_s": [None if not np.isfinite(v) else float(v) for v in b.part_time_s],
             "paths_part_xy": [None if not np.isfinite(p[0]) else [float(p[0]), float(p[1])] for p in b.part_place],
-            "sim_survival_s": b.sim_survival_s.tolist(), "log_survival_s": b.log_survival_s.tolist()}
+            "sim_survival_s": b.sim_survival_s.tolist(), "log_survival_s": b.log_survival_s.tolist(),
+            # runs cut short from outside (outcome.CENSORING): compared up to their stop
+            "censored_at_s": [None if not np.isfinite(v) else float(v) for v in b.censored_at_s]}
 
 
 def _reduction(before, after):

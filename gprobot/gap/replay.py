@@ -41,6 +41,7 @@ from ..interpreter import terminal_values
 from ..sim import effects as fx_mod
 from ..sim import kernel, pieces
 from ..fitness import case_raw_fitness, fitness_code
+from ..outcome import CENSORING
 from ..sim.raycast import cast_ray, incidence_rad
 from ..sim.simulator import robot_params
 from ..sim.world import World, load_world
@@ -651,6 +652,7 @@ class Behaviour:
     part_place: np.ndarray          # (n, 2) where (on the logged path)
     sim_paths: list
     sim_reason: list
+    censored_at_s: np.ndarray       # where the log was cut short from outside (outcome.CENSORING), else NaN
 
 
 PART_M = 0.10   # paths "part" when they are this far apart (choice: ~ one robot step of 1 s)
@@ -670,15 +672,27 @@ def behaviour(ls: LogSet, fx: np.ndarray, js: Sequence[int] | None = None, seed:
     resimulate(pop.codes, pop.spans, pop.offsets, np.arange(m), ls.world.arrays, starts, ls.rp,
                ls.bearings, fx, seed, np.array(js, dtype=np.int64), survival, rotation, reason, nsteps, path)
     kind = fitness_code(fitness)
-    T, w = ls.robot.time_limit_s, ls.robot.turn_rate_rps
+    w, dt = ls.robot.turn_rate_rps, ls.robot.control_period_s
     out = Behaviour(survival, np.zeros(m), np.zeros(m), np.zeros(m), np.zeros(m), np.full(m, np.nan),
-                    np.full((m, 2), np.nan), [], [])
+                    np.full((m, 2), np.nan), [], [], np.full(m, np.nan))
     for q, j in enumerate(js):
         lg = ls.logs[j]
         T_j = float(lg.header["time_limit_s"])
-        out.sim_raw[q] = case_raw_fitness(survival[q], rotation[q], kind, T_j, w)
         lp = ls.poses[ls.starts[j]:ls.starts[j + 1]]
-        rot = float(np.unwrap(lp[:, 2])[-1] - lp[0, 2] + ls.cmd[ls.starts[j + 1] - 1, 0] * ls.robot.control_period_s)
+        rot = float(np.unwrap(lp[:, 2])[-1] - lp[0, 2] + ls.cmd[ls.starts[j + 1] - 1, 0] * dt)
+        sim_s, sim_rot = float(survival[q]), float(rotation[q])
+        if lg.reason in CENSORING:
+            # cut short from outside (a guard, the link, the operator): compare both runs up to
+            # the stop, as if the time limit were there, since what came after was never seen
+            t_c = float(lg.survival_s)
+            out.censored_at_s[q] = t_c
+            if sim_s > t_c:
+                n_c = min(int(round(t_c / dt)), int(nsteps[q]))
+                sim_s = t_c
+                sim_rot = float(np.unwrap(path[q, :n_c + 1, 2])[-1] - path[q, 0, 2])
+            T_j = max(t_c, dt)
+        out.sim_survival_s[q] = sim_s
+        out.sim_raw[q] = case_raw_fitness(sim_s, sim_rot, kind, T_j, w)
         out.log_survival_s[q] = lg.survival_s
         out.log_raw[q] = case_raw_fitness(lg.survival_s, rot, kind, T_j, w)
         sp = path[q, :nsteps[q] + 1]
@@ -687,11 +701,10 @@ def behaviour(ls: LogSet, fx: np.ndarray, js: Sequence[int] | None = None, seed:
         out.path_distance_m[q] = float(d.mean())
         far = np.flatnonzero(d > PART_M)
         if len(far):
-            out.part_time_s[q] = far[0] * ls.robot.control_period_s
+            out.part_time_s[q] = far[0] * dt
             out.part_place[q] = lp[far[0], :2]
         out.sim_paths.append(sp.copy())
         out.sim_reason.append(kernel.REASONS[reason[q]])
-    del T
     return out
 
 
