@@ -314,3 +314,4 @@ def test_emulate_command_refuses_lockstep_and_bad_clock_units():
     from gprobot import cli
     assert cli.main(["emulate", "--lockstep"]) == 2
     assert cli.main(["emulate", "--clock-unit", "fortnight"]) == 2
+    assert cli.main(["emulate", "--sonar-jitter", "-1"]) == 2

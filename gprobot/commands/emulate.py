@@ -29,7 +29,11 @@ def register(p: argparse.ArgumentParser) -> None:
                    help="a scripted fault, e.g. bump@5+1, stall@3:stream=sonar, corrupt@2+1:p=0.05")
     p.add_argument("--effects", default="none",
                    help="simulator effects (the gap-diagnosis spec) the emulated robot has (default none)")
-    p.add_argument("--seed", type=common.seed_int, default=0, help="seed of faults and effects")
+    p.add_argument("--sonar-jitter", type=int, default=0, metavar="RAW",
+                   help="+-RAW raw units (0.68 mm each) of random jitter on every sonar reading, as a real "
+                        "transducer has (default 0: the nominal simulator's exact readings, which can repeat "
+                        "bit for bit along a wall and trip the bridge's frozen-sonar guard; docs/robot.md)")
+    p.add_argument("--seed", type=common.seed_int, default=0, help="seed of faults, effects and jitter")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds of robot time")
     p.add_argument("--report", metavar="FILE", help="write the wire record and audit as JSON at exit")
     p.add_argument("--clock-unit", default="1us", metavar="UNIT",
@@ -72,6 +76,8 @@ def run(args: argparse.Namespace) -> int:
     faults = [parse_fault(s) for s in args.fault]
     preset = common.resolve_sim(args)
     world = common.load_world_or_fail(args.env)
+    if args.sonar_jitter < 0:
+        raise UsageError(f"--sonar-jitter must be >= 0 raw units, got {args.sonar_jitter}")
     if not args.time_scale > 0:
         raise UsageError(f"--time-scale must be > 0, got {args.time_scale!r}")
     effects = None if args.effects in (None, "", "none") else args.effects
@@ -79,7 +85,8 @@ def run(args: argparse.Namespace) -> int:
         emu = Emulator(world, robot=preset.robot, sonar_cfg=preset.sonar, start_pose=parse_pose(args.start_pose),
                        effects=effects or (), seed=args.seed,
                        time_scale=args.time_scale, transport="tcp" if args.tcp is not None else "pty",
-                       tcp_port=args.tcp or 0, faults=faults, clock_unit_s=unit, clock_speed=args.clock_speed)
+                       tcp_port=args.tcp or 0, faults=faults, clock_unit_s=unit, clock_speed=args.clock_speed,
+                       sonar_jitter_raw=args.sonar_jitter)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     done = threading.Event()
