@@ -325,3 +325,15 @@ def test_cli_one_line_errors_and_a_blind_case(tmp_path, capsys):
     assert doc["kind"] == "outside" and doc["effects"] == E.format_spec(parse_spec(draw_case(11, "outside")[1]))
     lg = runlog.read_runlog(tmp_path / "b" / "run-p00-r000.jsonl")
     assert lg.tracker is None and lg.header["time_limit_s"] == 3.0
+
+
+def test_a_noise_seed_redraws_the_nuisances_from_the_same_start_poses(tmp_path):
+    """A second realisation of the same runs: same start poses, other odometry errors and tracker."""
+    kw = dict(seed=3, time_limit_s=5.0, created="2026-12-15T00:00:00Z")
+    a = generate([CENTRING], "noise:sigma_m=0.02,rel=0", 1, tmp_path / "a", **kw)
+    b = generate([CENTRING], "noise:sigma_m=0.02,rel=0", 1, tmp_path / "b", noise_seed=99, **kw)
+    la, lb = runlog.read_runlog(a[0]), runlog.read_runlog(b[0])
+    assert np.array_equal(la.start_pose, lb.start_pose)
+    assert not np.array_equal(la.sonar, lb.sonar) and not np.array_equal(la.tracker, lb.tracker)
+    with pytest.raises(UsageError, match="noise_seed"):
+        generate([CENTRING], "none", 1, tmp_path / "c", noise_seed=-1, **kw)

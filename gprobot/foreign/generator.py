@@ -234,12 +234,14 @@ def generate(programs: Sequence[str], effects: str | Sequence[E.Effect], runs: i
              env: str | os.PathLike | Environment = "corridor", seed: int = 0, tracker: bool = True,
              time_limit_s: float = C.TIME_LIMIT_S, truth_path: str | os.PathLike | None = None,
              truth_extra: dict | None = None, first_run: int = 0, progress: bool = False,
-             created: str | None = None) -> list[Path]:
+             created: str | None = None, noise_seed: int | None = None) -> list[Path]:
     """Write ``run-p{p:02d}-r{r:03d}.jsonl`` for every program p and run r in
     ``first_run .. first_run + runs - 1`` into the empty (or new) ``log_dir``, and the
     sealed truth to ``truth_path`` (default ``<log_dir>.truth.json``).  Returns the paths.
 
     ``created`` (default: now) is the headers' timestamp; fix it for byte-identical reruns.
+    ``noise_seed`` (None: ``seed``) keys every random draw (effects, run-to-run nuisances,
+    tracker) apart from the start poses: a second realisation of the same runs.
     """
     if isinstance(programs, str) or not programs:
         raise UsageError("give at least one program (a list of s-expressions)")
@@ -261,6 +263,9 @@ def generate(programs: Sequence[str], effects: str | Sequence[E.Effect], runs: i
         raise UsageError(f"first_run must be a non-negative integer, got {first_run!r}")
     if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
         raise UsageError(f"seed must be a non-negative integer, got {seed!r}")
+    ns = seed if noise_seed is None else noise_seed
+    if not isinstance(ns, (int, np.integer)) or isinstance(ns, bool) or ns < 0:
+        raise UsageError(f"noise_seed must be a non-negative integer, got {noise_seed!r}")
     try:
         t_lim = float(time_limit_s)
     except (TypeError, ValueError):
@@ -287,12 +292,12 @@ def generate(programs: Sequence[str], effects: str | Sequence[E.Effect], runs: i
     bar = tqdm(total=len(progs) * runs, desc="foreign", unit="log", file=sys.stderr, disable=not progress)
     for p, prog in enumerate(progs):
         for r in range(first_run, first_run + runs):
-            odo = nuisances(seed, p, r, odo_fx)
-            res = simulate(prog, world, poses[r], fxs, n_steps, _run_key(seed, p, r), odo)
+            odo = nuisances(ns, p, r, odo_fx)
+            res = simulate(prog, world, poses[r], fxs, n_steps, _run_key(ns, p, r), odo)
             k = res["steps"]
             trk = None
             if tracker:
-                rng = np.random.default_rng([int(seed), p, r, 0x7AC])
+                rng = np.random.default_rng([int(ns), p, r, 0x7AC])
                 sig = np.array([C.TRACKER_SIGMA_M, C.TRACKER_SIGMA_M, C.TRACKER_SIGMA_RAD])
                 trk = res["pose"] + rng.normal(size=(k, 3)) * sig
             path = log_dir / f"run-p{p:02d}-r{r:03d}.jsonl"
@@ -310,7 +315,7 @@ def generate(programs: Sequence[str], effects: str | Sequence[E.Effect], runs: i
     bar.close()
     doc = {"generator": "foreign", "effects": E.format_spec(fxs),
            "effect_list": [{"name": e.name, "in_library": e.in_library, **e.params()} for e in fxs],
-           "seed": int(seed), "environment": world.name,
+           "seed": int(seed), "noise_seed": int(ns), "environment": world.name,
            "nuisances": {"tracker_sigma": {"xy_m": C.TRACKER_SIGMA_M, "theta_rad": C.TRACKER_SIGMA_RAD}
                          if tracker else None, "odometry": per_log},
            "logs": [q.name for q in paths], **(truth_extra or {})}

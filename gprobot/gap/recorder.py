@@ -120,7 +120,7 @@ def record(programs: Sequence[str], effects: Sequence[fx.Effect] | str, runs: in
            world: World | str = "corridor", seed: int = 0, tracker_sigma: tuple | None = TRACKER_SIGMA,
            time_limit_s: float | None = None, truth_path: str | Path | None = None,
            truth_extra: dict | None = None, first_run: int = 0, progress: bool = False,
-           sonar: SonarConfig = SonarConfig()) -> list[Path]:
+           sonar: SonarConfig = SonarConfig(), noise_seed: int | None = None) -> list[Path]:
     """Run every program ``runs`` times in the pseudo-reality; write one log per run.
 
     Run ``r`` of program ``p`` starts at :func:`start_poses` ``[r]`` and keys
@@ -128,19 +128,22 @@ def record(programs: Sequence[str], effects: Sequence[fx.Effect] | str, runs: in
     writes odometry only.  ``truth_path`` (None: ``<log_dir>.truth.json``
     beside the directory) receives the sealed truth.  ``sonar`` is the beam the
     pseudo-reality samples (e.g. more rays per cone than the diagnosis' nominal
-    5).  Returns the log paths.
+    5).  ``noise_seed`` (None: ``seed``) keys the random draws (effects, tracker) apart
+    from the start poses: the same seed with another noise seed is a second realisation
+    of the same runs.  Returns the log paths.
     """
+    ns = seed if noise_seed is None else noise_seed
     world = load_world(world) if isinstance(world, str) else world
     effects = fx.parse_spec(effects) if isinstance(effects, str) else tuple(effects)
     robot = RobotConfig() if time_limit_s is None else RobotConfig(time_limit_s=float(time_limit_s))
-    sim = Simulator(world, cases=1, robot=robot, sonar=sonar, effects=effects, seed=seed)
+    sim = Simulator(world, cases=1, robot=robot, sonar=sonar, effects=effects, seed=ns)
     log_dir = Path(log_dir)
     if log_dir.exists() and any(log_dir.glob("*.jsonl")):
         raise UsageError(f"{log_dir} already holds run logs; record into an empty directory")
     if runs < 1:
         raise UsageError(f"--runs must be at least 1, got {runs}")
     poses = start_poses(world, first_run + runs, seed, robot.radius_m)
-    rng = np.random.default_rng([int(seed), 0x7EAC])
+    rng = np.random.default_rng([int(ns), 0x7EAC])
     sources = ["odometry"] + (["tracker"] if tracker_sigma is not None else [])
     paths = []
     jobs = [(p, r) for p in range(len(programs)) for r in range(first_run, first_run + runs)]
@@ -165,7 +168,7 @@ def record(programs: Sequence[str], effects: Sequence[fx.Effect] | str, runs: in
     bar.close()
     doc = {"effects": fx.format_spec(effects),
            "effect_list": [{"name": e.name, "in_library": e.in_library, **e.magnitudes()} for e in effects],
-           "seed": int(seed), "tracker_sigma": None if tracker_sigma is None else list(tracker_sigma),
+           "seed": int(seed), "noise_seed": int(ns), "tracker_sigma": None if tracker_sigma is None else list(tracker_sigma),
            "logs": [p.name for p in paths], **(truth_extra or {})}
     truth_path = Path(truth_path) if truth_path is not None else log_dir.with_name(log_dir.name + ".truth.json")
     if truth_path.resolve().parent == log_dir.resolve():
@@ -223,7 +226,7 @@ def record_bridge(programs: Sequence[str], effects: Sequence[fx.Effect] | str, r
            # of the base, not a hidden effect (fx.SonarLag, docs/gap.md)
            "timing_effects": [fx.SonarLag().spec()],
            "effect_list": [{"name": e.name, "in_library": e.in_library, **e.magnitudes()} for e in effects],
-           "seed": int(seed), "tracker_sigma": None if tracker_sigma is None else list(tracker_sigma),
+           "seed": int(seed), "noise_seed": int(ns), "tracker_sigma": None if tracker_sigma is None else list(tracker_sigma),
            "logs": [q.name for q in paths], **(truth_extra or {})}
     truth_path = Path(truth_path) if truth_path is not None else log_dir.with_name(log_dir.name + ".truth.json")
     truth_mod.seal(doc, truth_path)
