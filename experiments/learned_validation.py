@@ -39,7 +39,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from gprobot.gap import diagnosis, recorder, truth  # noqa: E402  (the scorer may read the truth)
+from gprobot.gap import diagnosis, recorder, replay, truth  # noqa: E402  (the scorer may read the truth)
 from gprobot.sim import effects as fx  # noqa: E402
 
 from gap_blind_validation import PROGS  # noqa: E402  (the blind validation's four controllers)
@@ -68,14 +68,40 @@ def cases(quick: bool) -> list[dict]:
     return out
 
 
-def _generate(case: dict, logs: Path, sealed: Path, runs: int, T: float, seed: int) -> None:
+def _generate(case: dict, logs: Path, sealed: Path, runs: int, T: float, seed: int,
+              noise_seed: int | None = None) -> None:
     extra = {"kind": case["kind"]}
     if case["generator"] == "gprobot":
         recorder.record(PROGS, fx.parse_spec(case["spec"]), runs, logs, seed=seed, time_limit_s=T,
-                        truth_path=sealed, truth_extra=extra)
+                        truth_path=sealed, truth_extra=extra, noise_seed=noise_seed)
     else:
         from gprobot.foreign import generate
-        generate(PROGS, case["spec"], runs, logs, seed=seed, time_limit_s=T, truth_path=sealed, truth_extra=extra)
+        generate(PROGS, case["spec"], runs, logs, seed=seed, time_limit_s=T, truth_path=sealed, truth_extra=extra,
+                 noise_seed=noise_seed)
+
+
+#: the reality replicate's noise seed is the case's seed plus this (choice: any other value)
+REPLICATE_NOISE_OFFSET = 7919
+
+
+def reality_floor(logs: Path, replicate: Path, heldout: list) -> dict:
+    """How far two realisations of one pseudo-reality already differ on the held-out runs
+    (same controllers and start poses, every random draw redrawn): the behavioural gap that
+    even a perfect stochastic model shows against one realisation, in the closure's terms."""
+    la, lb = replay.load_logs([logs]), replay.load_logs([replicate])
+    ja = [la.names.index(n) for n in heldout]
+    jb = [lb.names.index(n) for n in heldout]
+    f0 = fx.pack(())
+    ba, bb = replay.behaviour(la, f0, ja), replay.behaviour(lb, f0, jb)
+    path = []
+    for a, b in zip(ja, jb):
+        pa = la.poses[la.starts[a]:la.starts[a + 1]]
+        pb = lb.poses[lb.starts[b]:lb.starts[b + 1]]
+        n = min(len(pa), len(pb))
+        path.append(float(np.hypot(pa[:n, 0] - pb[:n, 0], pa[:n, 1] - pb[:n, 1]).mean()))
+    return {"survival_gap_s": float(np.abs(ba.log_survival_s - bb.log_survival_s).mean()),
+            "fitness_gap": float(np.abs(ba.log_raw - bb.log_raw).mean()),
+            "path_distance_m": float(np.mean(path))}
 
 
 def case_task(t: dict) -> dict:
@@ -90,6 +116,10 @@ def case_task(t: dict) -> dict:
         dt = time.perf_counter() - t0
         tr = truth.unseal(sealed)
         doc = d.doc
+        rep = tmp / "replicate"
+        _generate(t, rep, tmp / "replicate.truth.json", t["runs"], t["time_limit_s"], t["seed"],
+                  noise_seed=t["seed"] + REPLICATE_NOISE_OFFSET)
+        floor = reality_floor(logs, rep, doc["closure"]["heldout_logs"])
         lrn = doc.get("learned") or {"used": False}
         blob = None
         if lrn.get("used") and lrn.get("file"):
@@ -100,7 +130,7 @@ def case_task(t: dict) -> dict:
          "named": [e["name"] for e in doc["effects"]], "library_spec": doc["spec"],
          "parts": {k: v["status"] for k, v in doc["parts"].items()},
          "library_closure": doc["closure"]["levels"], "learned": lrn, "learned_npz_b64": blob,
-         "diagnosis_s": dt, "steps": doc["logs"]["steps"]}
+         "diagnosis_s": dt, "steps": doc["logs"]["steps"], "reality_floor": floor}
     return json.loads(json.dumps(r, default=float))
 
 
@@ -164,7 +194,7 @@ def score(results: list[dict], transfers: list[dict]) -> dict:
     for i, r in enumerate(results):
         lrn = r["learned"]
         row = {"case": i, "generator": r["generator"], "kind": r["kind"], "spec": r["spec"], "verdict": r["verdict"],
-               "named": r["named"], "learned_used": bool(lrn.get("used"))}
+               "named": r["named"], "learned_used": bool(lrn.get("used")), "reality_floor": r.get("reality_floor")}
         lib = r["library_closure"]
         row["library"] = {k: red(lib, k) for k in ("survival_gap_s", "fitness_gap", "sonar_mean_abs_m",
                                                    "path_distance_m")}
@@ -196,6 +226,16 @@ def score(results: list[dict], transfers: list[dict]) -> dict:
         a = sum((results[c["case"]]["learned"]["closure_heldout"].get(key) or {}).get("after") or 0.0 for c in used)
         return None if b <= 1e-12 else 1.0 - a / b
     out["pooled_gap_closed_learned"] = {k: pooled(k) for k in ("survival_gap_s", "fitness_gap", "sonar_mean_abs_m")}
+
+    def pooled_reducible(key):
+        """Closure of the part of the gap a model can close: (before - after) / (before - floor),
+        the floor being the gap between two realisations of the reality (:func:`reality_floor`)."""
+        b = sum((results[c["case"]]["library_closure"].get(key) or {}).get("before") or 0.0 for c in used)
+        a = sum((results[c["case"]]["learned"]["closure_heldout"].get(key) or {}).get("after") or 0.0 for c in used)
+        f = sum((results[c["case"]].get("reality_floor") or {}).get(key, 0.0) for c in used)
+        return {"before_sum": b, "after_sum": a, "floor_sum": f,
+                "reducible_closed": None if b - f <= 1e-12 else (b - a) / (b - f)}
+    out["pooled_reducible_gap_closed_learned"] = {k: pooled_reducible(k) for k in ("survival_gap_s", "fitness_gap")}
     material = [c for c in used if (c["before"]["survival_gap_s"] or 0.0) > 1.0]
     out["cases_with_survival_gap_over_1s"] = len(material)
     out["median_closed_material"] = {k: (None if not material else float(np.median(
@@ -293,7 +333,8 @@ def main(argv=None) -> int:
     for c in sc["cases"]:
         print(c["generator"], c["kind"], c["spec"], c["verdict"], "learned" if c["learned_used"] else "library",
               json.dumps(c.get("learned", c["library"])))
-    for k in ("outside_n", "outside_learned_used", "pooled_gap_closed_learned", "median_closed_material",
+    for k in ("outside_n", "outside_learned_used", "pooled_gap_closed_learned", "pooled_reducible_gap_closed_learned",
+              "median_closed_material",
               "learned_over_identified_library", "r2_median_heldout"):
         print(f"{k}: {json.dumps(sc.get(k))}")
     for t in sc.get("transfer", []):
