@@ -298,6 +298,101 @@ def test_a_schedule_fires_its_groups_together_and_in_order():
     assert not (d & ~fires[:rows]).any()
 
 
+# --- a ring-fired sonar reads at the pose of its firing time -----------------------------------
+@pytest.mark.parametrize("spec", ["ring:period_s=0.5", "ring:period_s=0.42,groups=4,interleave=1,order_step=3",
+                                  "ring:period_s=1.3,groups=12,interleave=0,order_step=5"])
+def test_the_firing_age_is_the_time_since_the_sonars_own_firing(spec):
+    """t - t_f for the firing t_f = slot x period / groups + n x period that falls in (t - dt, t]
+    (found here by listing the firings), -1 when none does; at step 0 every sonar fires now."""
+    fx = effects.pack(effects.parse_spec(spec))
+    ring = effects.parse_spec(spec)[0]
+    slots, g_n, period, dt = list(ring.firing_slots()), len(set(ring.firing_slots())), ring.period_s, 0.1
+    for step in range(0, 80):
+        t = step * dt
+        for i in range(24):
+            age = pieces.ring_age(i, 24, step, dt, fx)
+            if step == 0:
+                assert age == 0.0
+                continue
+            times = [slots[i] * period / g_n + n * period for n in range(int(t / period) + 2)]
+            inside = [tf for tf in times if t - dt + 1e-9 < tf <= t + 1e-9]
+            if inside:
+                assert age == pytest.approx(t - inside[0], abs=1e-9) and 0.0 <= age < dt
+            else:
+                assert age == -1.0
+            assert pieces.ring_fires(i, 24, step, dt, fx) == (age >= 0.0)
+    off = effects.pack(())
+    assert all(pieces.ring_age(i, 24, s, dt, off) == 0.0 for i in range(24) for s in range(5))
+
+
+def test_without_a_ring_period_above_the_control_period_nothing_changes_bit_for_bit():
+    nominal = Simulator("corridor", cases=2, robot=_short()).trajectory(PROG, 1)
+    every_period = Simulator("corridor", cases=2, robot=_short(), effects="ring:period_s=0.1").trajectory(PROG, 1)
+    for name in ("pose", "sonar", "cmd"):
+        assert np.array_equal(getattr(nominal, name), getattr(every_period, name)), name
+
+
+@pytest.mark.parametrize("spec", ["ring:period_s=0.5", "ring:period_s=0.42,groups=4,interleave=1,order_step=3"])
+def test_a_ring_run_differs_only_by_the_firing_pose(spec):
+    """Each reading a ring-fired sonar takes is the nominal sensor's at the pose of its firing,
+    interpolated (x, y linearly, heading on the shorter arc) between the previous period's pose
+    and this one's; one fired at age 0 reads bit for bit what the period's pose gives."""
+    sim = Simulator("corridor", cases=2, robot=_short(), effects=spec)
+    t = sim.trajectory(PROG, 1)
+    assert np.ptp(t.pose[:, 2]) > 0.3                 # it turns: the heading matters
+    nominal = effects.pack(())
+    rays = kernel.ray_table(sim.bearings, sim.rp, nominal)
+    readings, scratch = np.empty(24), kernel.sense_scratch(24)
+    n_aged = n_now = 0
+    for k in range(1, len(t.sonar)):
+        for i in range(24):
+            age = pieces.ring_age(i, 24, k, 0.1, sim.fx)
+            if age < 0.0:
+                assert t.sonar[k, i] == t.sonar[k - 1, i]             # not fired: held
+                continue
+            a, b = t.pose[k - 1], t.pose[k]
+            u = 1.0 - age / 0.1                                       # share of the period done
+            dth = (b[2] - a[2] + np.pi) % (2 * np.pi) - np.pi
+            pose = (a[0] + u * (b[0] - a[0]), a[1] + u * (b[1] - a[1]), a[2] + u * dth)
+            if age == 0.0:
+                pose, n_now = b, n_now + 1
+            else:
+                n_aged += 1
+            kernel.sense(sim.world.arrays, *pose, rays, sim.rp, nominal, 0, 0, k, readings, scratch)
+            if age == 0.0:
+                assert t.sonar[k, i] == readings[i]                   # bit for bit
+            else:
+                assert t.sonar[k, i] == pytest.approx(readings[i], abs=1e-9), (k, i, age)
+    assert n_aged > 100 and (n_now > 10 or "groups" in spec)
+
+
+def test_a_moving_ring_reads_between_the_poses_and_the_stepped_robot_agrees():
+    """Against reading every fired sonar at the period's pose (the rule before), the firing pose
+    changes readings while turning; the single-robot simulator steps the very same rule."""
+    from gprobot.sim.robot import SimRobot
+    from gprobot.interpreter import Program
+    spec = "ring:period_s=0.42,groups=4,interleave=1,order_step=3"
+    sim = Simulator("corridor", cases=2, robot=_short(), effects=spec)
+    t = sim.trajectory(PROG, 1)
+    rays = kernel.ray_table(sim.bearings, sim.rp, sim.fx)
+    readings, scratch = np.empty(24), kernel.sense_scratch(24)
+    old = np.empty_like(t.sonar)
+    for k in range(len(t.sonar)):                    # the old rule: no previous pose (standing still)
+        kernel.sense(sim.world.arrays, *t.pose[k], rays, sim.rp, sim.fx, sim.seed, 1, k, readings, scratch)
+        old[k] = readings
+    assert np.abs(old - t.sonar).max() > 0.01
+    robot = SimRobot("corridor", robot=_short(), effects=spec, case_key=1)
+    robot.reset(sim.starts[1])
+    prog = Program.parse(PROG)
+    from gprobot.interpreter import execute
+    frames, saved, turn = np.empty(len(prog.codes) + 1, dtype=np.int64), np.empty(len(prog.codes) + 1), 0.0
+    for k in range(len(t.sonar)):
+        s = robot.sonar()
+        assert np.array_equal(s, t.sonar[k]), k
+        turn, _ = execute(prog.codes, prog.spans, 0, s, turn, sim.robot.turn_rate_rps, frames, saved)
+        robot.step(turn, sim.robot.speed_mps)
+
+
 def test_bad_schedules_are_usage_errors():
     for bad in ("ring:groups=5", "ring:groups=12,order_step=4", "ring:interleave=2", "ring:groups=0",
                 "specular:soft_deg=-1", "specular:soft_deg=20"):

@@ -75,10 +75,11 @@ def test_null_pseudo_reality_has_no_residual(tmp):
 
 
 @pytest.mark.parametrize("spec", ["sonar_lag:mask=6710886", "sonar_lag:mask=6710886;ring:period_s=0.5",
-                                  "ring:period_s=0.7"])
+                                  "ring:period_s=0.7", "ring:period_s=0.42,groups=4,interleave=1,order_step=3"])
 def test_the_replay_applies_the_sensing_timing_exactly_as_the_kernel(tmp, spec):
-    """Sonar lag and ring timing (one rule each, ``pieces``) replayed at the logged poses give
-    the logged readings: the replay and the simulator share the pieces, not copies."""
+    """Sonar lag and ring timing (one rule each, ``pieces``; a ring-fired sonar at the pose of
+    its firing, between two logged poses) replayed at the logged poses give the logged readings:
+    the replay and the simulator share the pieces, not copies."""
     d = _record(tmp, "timing_" + spec.replace(":", "_").replace(";", "_").replace("=", ""), spec, tracker=None)
     ls = replay.load_logs([d])
     S = replay.predict_sonar(ls, fx_mod.pack(fx_mod.parse_spec(spec)))

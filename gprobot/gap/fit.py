@@ -418,9 +418,10 @@ class SensingData(PartData):
             return self._cache[key]
         g, timing = replay.at_pose(f)
         if replay.timed(self.ls, timing):
-            gk = tuple(np.round(g, 9))
+            # keep one full replay (its ring fired at the firing poses); lags gather from it
+            gk = tuple(np.round(np.concatenate([g, timing[replay.RING_SLOTS]]), 9))
             if gk not in self._full:
-                self._full = {gk: replay.predict_sonar(self.ls, g)}     # keep one full replay
+                self._full = {gk: replay.timed_base(self.ls, g, timing, self.ls.poses)}
             S = replay.apply_timing(self.ls, self._full[gk], timing)[self.rows]
         else:
             S = replay.predict_sonar(self.ls, f, self.rows)

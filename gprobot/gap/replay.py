@@ -67,6 +67,32 @@ def sense_at_poses(world, poses, steps, rays, rp, fx, out):
             out[k, i] = readings[i]
 
 
+@numba.njit(cache=True, parallel=True)
+def sense_fired(world, poses, steps, rays, rp, fx, out):
+    """The sensing pipeline at every row with ``fx``'s ring timing: each sonar that fires
+    in a row's period reads at the pose of its firing, between the logged pose of the row
+    before (same log: ``steps`` > 0) and the row's (``kernel.sense``'s rule, the same call);
+    a sonar that does not fire there is NaN (:func:`apply_timing` takes each reading from its
+    last firing).  Sonar lag must be off in ``fx``."""
+    n = poses.shape[0]
+    m = rays.shape[0]
+    for k in prange(n):
+        readings = np.empty(m)
+        for i in range(m):
+            readings[i] = np.nan
+        scratch = np.empty(2 * m)
+        prev = np.empty(3)
+        j = np.int64(k)                    # (the prange index may be unsigned)
+        if steps[k] > 0:
+            j -= 1
+        for q in range(3):
+            prev[q] = poses[j, q]
+        kernel.sense(world, poses[k, 0], poses[k, 1], poses[k, 2], rays, rp, fx, 0, 0, steps[k],
+                     readings, scratch, prev)
+        for i in range(m):
+            out[k, i] = readings[i]
+
+
 @numba.njit(cache=True)
 def timing_index(steps, starts, fx, dt, m, out):
     """The row whose at-pose reading each sonar reports at each row, under the sensing
@@ -402,9 +428,7 @@ def predict_sonar(ls: LogSet, fx: np.ndarray, rows: np.ndarray | None = None) ->
     f, timing = at_pose(fx)
     rays = kernel.ray_table(ls.bearings, ls.rp, f)
     if timed(ls, timing):
-        base = np.empty((len(ls.steps), len(ls.bearings)))
-        sense_at_poses(ls.world.arrays, ls.poses, ls.steps, rays, ls.rp, f, base)
-        out = apply_timing(ls, base, timing)
+        out = apply_timing(ls, timed_base(ls, f, timing, ls.poses, rays), timing)
         return out if rows is None else out[rows]
     r = np.arange(len(ls.steps)) if rows is None else rows
     out = np.empty((len(r), len(ls.bearings)))
@@ -420,9 +444,7 @@ def predict_sonar_at(ls: LogSet, fx: np.ndarray, rows: np.ndarray, poses: np.nda
     if timed(ls, timing):
         full = ls.poses.copy()
         full[rows] = poses
-        base = np.empty((len(ls.steps), len(ls.bearings)))
-        sense_at_poses(ls.world.arrays, full, ls.steps, rays, ls.rp, f, base)
-        return apply_timing(ls, base, timing)[rows]
+        return apply_timing(ls, timed_base(ls, f, timing, full, rays), timing)[rows]
     out = np.empty((len(rows), len(ls.bearings)))
     sense_at_poses(ls.world.arrays, np.ascontiguousarray(poses), np.ascontiguousarray(ls.steps[rows]),
                    rays, ls.rp, f, out)
@@ -452,6 +474,23 @@ def timed(ls: LogSet, timing: np.ndarray) -> bool:
     return timing[fx_mod.RING_PERIOD] > ls.robot.control_period_s or timing[fx_mod.SONAR_LAG] != 0.0
 
 
+#: the ring's slots (period and form): the replay fires the ring at these poses itself
+RING_SLOTS = np.array(sorted(fx_mod.EFFECTS["ring"].slots.values()), dtype=np.int64)
+
+
+def timed_base(ls: LogSet, f: np.ndarray, timing: np.ndarray, poses: np.ndarray,
+               rays: np.ndarray | None = None) -> np.ndarray:
+    """The full-step replay that :func:`apply_timing` gathers from: ``f`` (of :func:`at_pose`)
+    with the ring of ``timing``, each ring-fired sonar read at its firing pose between the rows'
+    ``poses`` (:func:`sense_fired`; the other entries NaN, never gathered)."""
+    g = np.array(f, dtype=np.float64, copy=True)
+    g[RING_SLOTS] = timing[RING_SLOTS]
+    rays = kernel.ray_table(ls.bearings, ls.rp, g) if rays is None else rays
+    base = np.empty((len(ls.steps), len(ls.bearings)))
+    sense_fired(ls.world.arrays, np.ascontiguousarray(poses), ls.steps, rays, ls.rp, g, base)
+    return base
+
+
 def apply_timing(ls: LogSet, base: np.ndarray, timing: np.ndarray) -> np.ndarray:
     """Readings under the sensing timing effects from a full-step replay ``base``
     (exactly kernel.sense's rules, the same compiled pieces)."""
@@ -460,13 +499,6 @@ def apply_timing(ls: LogSet, base: np.ndarray, timing: np.ndarray) -> np.ndarray
     out = np.empty_like(base)
     gather(base, idx, out)
     return out
-
-
-def apply_ring(ls: LogSet, base: np.ndarray, period: float) -> np.ndarray:
-    """Readings under ring timing of ``period`` from a full-step replay ``base``."""
-    timing = fx_mod.NOMINAL.copy()
-    timing[fx_mod.RING_PERIOD] = period
-    return apply_timing(ls, base, timing)
 
 
 def gather_observed(ls: LogSet, base: np.ndarray) -> np.ndarray:
@@ -493,22 +525,32 @@ def lagged(ls: LogSet, base: np.ndarray, lags: np.ndarray) -> np.ndarray:
     return out
 
 
+@numba.njit(cache=True)
+def poses_back(poses, steps, back, out):
+    """Row k's pose moved a share ``back[k]`` of the way back to the row before (within its
+    log; ``pieces.fire_pose``, the simulator's rule for a ring firing's pose)."""
+    for k in range(poses.shape[0]):
+        j = k - 1 if steps[k] > 0 else k
+        x, y, th = pieces.fire_pose(poses[k, 0], poses[k, 1], poses[k, 2], poses[j, 0], poses[j, 1],
+                                    poses[j, 2], back[k])
+        out[k, 0] = x
+        out[k, 1] = y
+        out[k, 2] = th
+
+
 def fire_poses(ls: LogSet, interval_s: float, t0_s: float) -> np.ndarray:
     """The pose at which each step's newest reading was taken, when a group of sonars
-    fires every ``interval_s`` from ``t0_s``: interpolated between the logged poses of
-    the step before and the step itself (the firing falls between them)."""
+    fires every ``interval_s`` from ``t0_s``: between the logged poses of the step before
+    and the step itself (the firing falls between them; :func:`poses_back`)."""
     dt = ls.robot.control_period_s
     t = ls.steps * dt
     n = np.floor((t - t0_s) / interval_s)
     tf = t0_s + n * interval_s
     inside = (n >= 0) & (tf > t - dt + 1e-12) & (ls.steps > 0)
-    frac = np.where(inside, (tf - (t - dt)) / dt, 1.0)
-    prev = ls.poses[np.maximum(np.arange(len(t)) - 1, 0)]
-    d = ls.poses - prev
-    d[:, 2] = np.arctan2(np.sin(d[:, 2]), np.cos(d[:, 2]))
-    out = prev + frac[:, None] * d
-    out[~inside] = ls.poses[~inside]
-    return np.ascontiguousarray(out)
+    back = np.where(inside, np.clip((t - tf) / dt, 0.0, 1.0), 0.0)
+    out = np.empty_like(ls.poses)
+    poses_back(ls.poses, ls.steps, back, out)
+    return out
 
 
 def predict_velocities(ls: LogSet, fx: np.ndarray) -> np.ndarray:

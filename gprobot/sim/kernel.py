@@ -91,14 +91,21 @@ def ray_table(bearings, rp, fx):
 
 
 @numba.njit(cache=True, nogil=True)
-def sense(world, x, y, th, rays, rp, fx, seed, case_key, step, readings, scratch):
+def sense(world, x, y, th, rays, rp, fx, seed, case_key, step, readings, scratch, prev=None):
     """Fill ``readings`` (24, metres in the configured origin) for pose (x, y, th).
 
     ``rays`` is :func:`ray_table`.  ``readings`` carries state between steps:
     with ring timing, a sonar that does not fire in this period keeps its
-    previous value.  ``scratch`` is float64[2 x 24] (:func:`sense_scratch`): its
+    previous value, and one that fires reads at the pose of its firing time
+    (``pieces.ring_age``, ``pieces.fire_pose``: between ``prev``, the previous
+    period's pose (x, y, th), and this one; without ``prev`` the robot stood
+    still).  ``scratch`` is float64[2 x 24] (:func:`sense_scratch`): its
     second half holds the lagged sonars' readings between periods (sonar lag).
     """
+    if prev is None:
+        x0, y0, th0 = x, y, th
+    else:
+        x0, y0, th0 = prev[0], prev[1], prev[2]
     radius = rp[RP_RADIUS]
     max_tr = rp[RP_MAX_TR]
     offset = rp[RP_OFFSET]
@@ -109,21 +116,27 @@ def sense(world, x, y, th, rays, rp, fx, seed, case_key, step, readings, scratch
     s = math.sin(th)
     n = rays.shape[0]
     for i in range(n):
-        if not pieces.ring_fires(i, n, step, dt, fx):
+        age = pieces.ring_age(i, n, step, dt, fx)
+        if age < 0.0:
             scratch[i] = readings[i]      # this sonar did not fire in this period
             continue
+        xi, yi, ci, si = x, y, c, s
+        if age > 0.0:                     # it fired age s ago: at the pose of that time
+            xi, yi, thi = pieces.fire_pose(x, y, th, x0, y0, th0, age / dt)
+            ci = math.cos(thi)
+            si = math.sin(thi)
         ax = rays[i, n_rays, 0]
         ay = rays[i, n_rays, 1]
-        ux = c * ax - s * ay                  # the sonar's axis
-        uy = s * ax + c * ay
-        px = x + radius * ux                  # the transducer, on the ring
-        py = y + radius * uy
+        ux = ci * ax - si * ay                  # the sonar's axis
+        uy = si * ax + ci * ay
+        px = xi + radius * ux                  # the transducer, on the ring
+        py = yi + radius * uy
         best = max_tr
         for j in range(n_rays):
             lx = rays[i, j, 0]
             ly = rays[i, j, 1]
-            dx = c * lx - s * ly
-            dy = s * lx + c * ly
+            dx = ci * lx - si * ly
+            dy = si * lx + ci * ly
             # one call site of the caster in this loop, so that LLVM inlines it (2x faster
             # than calling through ray_range); the effects run only when switched on
             r, seg = cast_ray(world, px, py, dx, dy, max_tr)
@@ -136,7 +149,8 @@ def sense(world, x, y, th, rays, rp, fx, seed, case_key, step, readings, scratch
             best = pieces.noise_reading(best, max_tr, fx, seed, case_key, step, i)
         scratch[i] = pieces.dead_sonar_reading(best + offset, i, max_tr + offset, fx)
     if learned.sensing_on(fx):             # the learned effect's draws (docs/learned.md)
-        learned.sense(world, x, y, th, rays, radius, max_tr, fx, seed, case_key, step, scratch[:n])
+        learned.sense(world, x, y, th, rays, rp[RP_RADIUS], rp[RP_MAX_TR], fx, seed, case_key, step,
+                      scratch[:n])
     pieces.sonar_lag_hold(scratch, n, step, dt, fx)
     for i in range(n):
         readings[i] = pieces.crosstalk_reading(scratch, i, n, fx, seed, case_key, step)
@@ -309,6 +323,7 @@ def run_case(codes, spans, start, size, world, pose0, rp, bearings, fx, seed, ca
     turn_rate = rp[RP_TURN_RATE]
     record = rec_t.shape[0] >= n_steps
     pose = pose0.copy()
+    prev = pose0.copy()          # the previous period's pose (ring timing senses between them)
     odo = pose0.copy()
     rays = ray_table(bearings, rp, fx)
     readings = np.empty(bearings.shape[0])
@@ -335,7 +350,7 @@ def run_case(codes, spans, start, size, world, pose0, rp, bearings, fx, seed, ca
         if in_contact(world, pose[0], pose[1], radius):
             reason = REASON_BUMP
             break
-        sense(world, pose[0], pose[1], pose[2], rays, rp, fx, seed, case_key, k, readings, scratch)
+        sense(world, pose[0], pose[1], pose[2], rays, rp, fx, seed, case_key, k, readings, scratch, prev)
         if readings.min() < abort:
             reason = REASON_SONAR
             break
@@ -348,6 +363,7 @@ def run_case(codes, spans, start, size, world, pose0, rp, bearings, fx, seed, ca
             rec_cmd[k, 0] = turn
             rec_cmd[k, 1] = rp[RP_SPEED]
         actuate(turn, rp[RP_SPEED], k, rp, fx, queue, act)
+        prev[:] = pose                     # where the next period's ring firings start from
         move(pose, act[0], act[1], dt)
         if learned_motion:
             learned.move(fx, pose, act[0] * dt, turn, k, history)

@@ -115,9 +115,10 @@ def _alloc(child, nn, cap):
 
 
 @numba.njit(cache=True, nogil=True)
-def _finish_node(m, world, pose, k, rot, c, post, rays, rp, fx, seed, case_key, readings, scratch,
+def _finish_node(m, world, pose, prev, k, rot, c, post, rays, rp, fx, seed, case_key, readings, scratch,
                  act, queue, has_aux, n_steps, kstep, rotn, posen, status, flags, red, aux, rbuf):
-    """Fill node m for the state (pose, k, rot, command in force c): the guards, the readings."""
+    """Fill node m for the state (pose, k, rot, command in force c): the guards, the readings
+    (ring timing senses between ``prev``, the parent's pose, and ``pose``)."""
     posen[m, 0] = pose[0]
     posen[m, 1] = pose[1]
     posen[m, 2] = pose[2]
@@ -130,7 +131,7 @@ def _finish_node(m, world, pose, k, rot, c, post, rays, rp, fx, seed, case_key, 
     if kernel.in_contact(world, pose[0], pose[1], rp[kernel.RP_RADIUS]):
         status[m] = kernel.REASON_BUMP
         return
-    kernel.sense(world, pose[0], pose[1], pose[2], rays, rp, fx, seed, case_key, k, readings, scratch)
+    kernel.sense(world, pose[0], pose[1], pose[2], rays, rp, fx, seed, case_key, k, readings, scratch, prev)
     if has_aux:
         aux[m, 0] = act[0]
         aux[m, 1] = act[1]
@@ -255,6 +256,7 @@ def memo_case(codes, spans, offsets, lo, world, pose0, rp, bearings, fx, seed, c
     queue = np.zeros((q, 2))
     act = np.zeros(2)
     pose = np.empty(3)
+    prev = np.empty(3)                           # the parent's pose
     maxsize = 1
     for i in range(lo, n):
         maxsize = max(maxsize, offsets[i + 1] - offsets[i])
@@ -268,7 +270,7 @@ def memo_case(codes, spans, offsets, lo, world, pose0, rp, bearings, fx, seed, c
         act[0] = 0.0
         act[1] = kernel.initial_velocity(rp, fx)
         pose[:] = pose0
-        _finish_node(m, world, pose, 0, 0.0, 1, False, rays, rp, fx, seed, case_key, readings, scratch,
+        _finish_node(m, world, pose, pose, 0, 0.0, 1, False, rays, rp, fx, seed, case_key, readings, scratch,
                      act, queue, has_aux, n_steps, kstep, rotn, posen, status, flags, red, aux, rbuf)
         counts[1] += 1
     for i in range(lo, n):
@@ -303,6 +305,7 @@ def memo_case(codes, spans, offsets, lo, world, pose0, rp, bearings, fx, seed, c
             parent = node
             while True:
                 kernel.actuate(turn, speed, k, rp, fx, queue, act)
+                prev[:] = pose
                 kernel.move(pose, act[0], act[1], dt)
                 rot += act[0] * dt
                 k += 1
@@ -312,7 +315,7 @@ def memo_case(codes, spans, offsets, lo, world, pose0, rp, bearings, fx, seed, c
                 if m < 0:
                     return i
                 child[parent, c] = m
-                _finish_node(m, world, pose, k, rot, c, post, rays, rp, fx, seed, case_key, readings,
+                _finish_node(m, world, pose, prev, k, rot, c, post, rays, rp, fx, seed, case_key, readings,
                              scratch, act, queue, has_aux, n_steps, kstep, rotn, posen, status, flags,
                              red, aux, rbuf)
                 counts[1] += 1

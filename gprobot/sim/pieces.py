@@ -176,11 +176,13 @@ def ring_slot(i, n, groups, interleave, order_step):
 
 
 @numba.njit(cache=True, nogil=True)
-def ring_fires(i, n, step, dt, fx):
-    """Ring timing: whether sonar ``i`` of ``n`` takes a new reading in period ``step``
-    (sonar i fires at phase slot * period / groups of each ring period, its slot from the
-    schedule, :func:`ring_slot`; the default schedule: phase i * period / n; one that does
-    not fire keeps its last reading)."""
+def ring_age(i, n, step, dt, fx):
+    """Ring timing: how long ago (s, in [0, dt)) sonar ``i`` of ``n`` fired within period
+    ``step``, i.e. t - t_f for its firing time t_f in (t - dt, t], or -1.0 when it did not
+    fire (it keeps its last reading).  Sonar i fires at phase slot * period / groups of each
+    ring period, its slot from the schedule (:func:`ring_slot`; the default schedule: phase
+    i * period / n).  Without ring timing (period <= dt) and at step 0 every sonar fires
+    now (age 0)."""
     period = fx[_RING]
     if period > dt and step > 0:
         t = step * dt
@@ -190,8 +192,30 @@ def ring_fires(i, n, step, dt, fx):
         else:
             m = ring_slot(i, n, g_n, fx[_RING_INTERLEAVE], fx[_RING_ORDER])
             phase = m * period / ring_groups(n, g_n)
-        return math.floor((t - phase) / period) != math.floor((t - dt - phase) / period)
-    return True
+        c1 = math.floor((t - phase) / period)
+        if c1 == math.floor((t - dt - phase) / period):
+            return -1.0
+        age = t - (phase + c1 * period)             # the firing c1 fell in this period
+        return min(max(age, 0.0), dt)
+    return 0.0
+
+
+@numba.njit(cache=True, nogil=True)
+def ring_fires(i, n, step, dt, fx):
+    """Ring timing: whether sonar ``i`` of ``n`` takes a new reading in period ``step``
+    (:func:`ring_age` >= 0; one that does not fire keeps its last reading)."""
+    return ring_age(i, n, step, dt, fx) >= 0.0
+
+
+@numba.njit(cache=True, nogil=True)
+def fire_pose(x, y, th, x0, y0, th0, back):
+    """The pose a share ``back`` (age / dt, in [0, 1]) of the way from the period's pose
+    (x, y, th) back to the previous period's (x0, y0, th0): x, y linearly, the heading
+    along the shortest arc.  ``back`` = 0 gives (x, y, th) exactly.  Where a ring-fired
+    sonar took its reading (the simulator's and the replays' one rule)."""
+    d = th - th0
+    d = math.atan2(math.sin(d), math.cos(d))
+    return x - back * (x - x0), y - back * (y - y0), th - back * d
 
 
 @numba.njit(cache=True, nogil=True)

@@ -42,6 +42,7 @@ class SimRobot:
 
     def reset(self, pose) -> None:
         self._pose = np.array(pose, dtype=np.float64).reshape(3).copy()
+        self._prev = self._pose.copy()   # the previous period's pose (ring timing senses between)
         self._odo = self._pose.copy()
         self._rays = kernel.ray_table(self.bearings, self.rp, self.fx)
         self._readings = np.empty(len(self.bearings))
@@ -71,7 +72,7 @@ class SimRobot:
         if self._sensed_at != self._step:
             x, y, th = self._pose
             kernel.sense(self.world.arrays, x, y, th, self._rays, self.rp, self.fx, self.seed,
-                         self.case_key, self._step, self._readings, self._scratch)
+                         self.case_key, self._step, self._readings, self._scratch, self._prev)
             self._sensed_at = self._step
         return self._readings.copy()
 
@@ -88,6 +89,7 @@ class SimRobot:
             self.sonar()       # ring timing needs every period sensed, in order
         kernel.actuate(float(turn_rps), float(speed_mps), self._step, self.rp, self.fx, self._queue, self._act)
         w, v = self._act
+        self._prev[:] = self._pose
         kernel.move(self._pose, w, v, dt)
         if learned.motion_on(self.fx):
             learned.move(self.fx, self._pose, w * dt, float(turn_rps), self._step, self._history)
