@@ -84,6 +84,8 @@ class SonarConfig:
 
 
 FITNESS_FUNCTIONS = ("sqrt", "cubed")   # raw fitness per case (gprobot/fitness.py); sqrt is the default
+#: most validation fitness cases a run may ask for (``GPConfig.validation_cases``)
+MAX_VALIDATION_CASES = 1000
 
 #: the constant terminals of the primitive set (paper 3.1)
 EDGING_DISTANCE_M = 0.50                # EDG: the desired distance to a wall
@@ -112,6 +114,8 @@ class GPConfig:
     elitism: int = 0                    # paper had none; >0 copies the best unchanged
     fitness: str = "sqrt"               # paper 4.2: 1 - D(1 - sqrt(R_s)) for most runs
     fitness_cases: int = 3              # paper 4.2: three fitness cases in simulation
+    validation_cases: int = 0           # champion validation (docs/gp.md): N fresh start poses; 0 = off
+    validation_candidates: int = 10     # ... re-evaluating the last generation's top K plus the best so far
 
     def __post_init__(self) -> None:
         ints = ("population", "generations", "tournament_size", "init_min_depth",
@@ -138,6 +142,13 @@ class GPConfig:
                              f"population ({self.population})")
         if self.fitness not in FITNESS_FUNCTIONS:
             raise ValueError(f"GPConfig.fitness must be one of {FITNESS_FUNCTIONS}, got {self.fitness!r}")
+        if not (isinstance(self.validation_cases, int) and not isinstance(self.validation_cases, bool)
+                and 0 <= self.validation_cases <= MAX_VALIDATION_CASES):
+            raise ValueError(f"GPConfig.validation_cases must be an integer in [0, {MAX_VALIDATION_CASES}], "
+                             f"got {self.validation_cases!r}")
+        if not (isinstance(self.validation_candidates, int) and not isinstance(self.validation_candidates, bool)
+                and self.validation_candidates >= 1):
+            raise ValueError(f"GPConfig.validation_candidates must be an integer >= 1, got {self.validation_candidates!r}")
         if not (isinstance(self.duplicate_retries, int) and self.duplicate_retries >= 0):
             raise ValueError(f"GPConfig.duplicate_retries must be an integer >= 0, got {self.duplicate_retries!r}")
 

@@ -371,6 +371,77 @@ class RunResult:
     seed: int
     already_finished: bool = False   # resume found nothing left to do
     out_dir: Path | None = None
+    champion: "Champion | None" = None   # champion validation's pick (None: validation off)
+
+
+@dataclass(frozen=True)
+class Champion:
+    """Champion validation: the run's pick on validation fitness cases (``docs/gp.md``).
+
+    ``candidates`` are the best so far (first) and the last generation's top
+    ``GPConfig.validation_candidates`` distinct programs by training raw
+    fitness, in that order; ``training_raw`` and ``validation_raw`` are theirs.
+    ``index`` is the pick: the lowest validation raw, a tie to the lower
+    training raw, then to the earlier candidate.
+    """
+
+    program: str
+    codes: np.ndarray
+    validation_raw: float       # the champion's raw fitness on the validation cases
+    training_raw: float         # ... and on the training cases
+    index: int                  # its place among the candidates (0: the best so far)
+    candidates: tuple           # s-expressions
+    training_raw_all: np.ndarray
+    validation_raw_all: np.ndarray
+    validation_cases: int       # N (-1: not given)
+    seconds: float              # wall time of the validation
+
+    def to_json(self) -> dict:
+        return {"program": self.program, "validation_raw": self.validation_raw, "training_raw": self.training_raw,
+                "index": self.index, "is_best_so_far": self.index == 0, "validation_cases": self.validation_cases,
+                "seconds": self.seconds,
+                "candidates": [{"program": p, "training_raw": float(t), "validation_raw": float(v)}
+                               for p, t, v in zip(self.candidates, self.training_raw_all, self.validation_raw_all)]}
+
+
+def champion_candidates(population: tree.Population, raw: np.ndarray, best_codes: np.ndarray,
+                        best_raw: float, k: int) -> tuple[list[np.ndarray], np.ndarray]:
+    """The best so far, then the top ``k`` distinct programs of ``population`` by raw (ties: lower index).
+
+    A program equal to one already listed is skipped (its training fitness is the same).
+    """
+    programs, train, seen = [np.asarray(best_codes, np.uint8)], [float(best_raw)], {np.asarray(best_codes, np.uint8).tobytes()}
+    for i in np.argsort(np.asarray(raw, np.float64), kind="stable"):
+        if len(programs) > k:
+            break
+        p = population.program(int(i))
+        key = p.tobytes()
+        if key not in seen:
+            seen.add(key)
+            programs.append(p.copy())
+            train.append(float(raw[i]))
+    return programs, np.array(train)
+
+
+def pick_champion(training_raw: np.ndarray, validation_raw: np.ndarray) -> int:
+    """The candidate with the lowest validation raw; a tie to the lower training raw, then the earlier one."""
+    v, t = np.asarray(validation_raw, np.float64), np.asarray(training_raw, np.float64)
+    return int(np.lexsort((np.arange(len(v)), t, v))[0])
+
+
+def validate_champion(validation: FitnessFunction, population: tree.Population, raw: np.ndarray,
+                      best_codes: np.ndarray, best_raw: float, k: int, generation: int,
+                      validation_cases: int = -1) -> Champion:
+    """Re-evaluate the candidates (:func:`champion_candidates`) on ``validation``, one batch; pick the champion."""
+    import time
+    t0 = time.perf_counter()
+    programs, train = champion_candidates(population, raw, best_codes, best_raw, k)
+    cand = tree.population_of(programs)
+    val = _evaluate(validation, cand, generation).raw
+    i = pick_champion(train, val)
+    return Champion(tree.to_sexpr(programs[i]), programs[i], float(val[i]), float(train[i]), i,
+                    tuple(tree.to_sexpr(p) for p in programs), train, val, int(validation_cases),
+                    time.perf_counter() - t0)
 
 
 def _write_records(out_dir: Path, history: Sequence[dict], best_sexpr: str) -> None:
@@ -402,7 +473,7 @@ def _check_resumable(state: ckpt.Checkpoint, config: GPConfig, seed: int, settin
 
 def run(config: GPConfig, fitness: FitnessFunction, seed: int, out_dir: Path | str | None = None,
         resume: bool = False, progress: Callable[[int, dict], None] | None = None,
-        settings: dict | None = None) -> RunResult:
+        settings: dict | None = None, validation: FitnessFunction | None = None) -> RunResult:
     """Run GP for ``config.generations`` generations; the best-so-far program wins.
 
     Loop: P0 = ramped half-and-half; for each generation g: evaluate P_g, record
@@ -417,9 +488,19 @@ def run(config: GPConfig, fitness: FitnessFunction, seed: int, out_dir: Path | s
     ``generations`` is extended.  ``settings`` (JSON-able, opaque: the CLI's
     environment, fitness cases, ...) is stored in the checkpoint; on resume,
     None means "the stored ones".
+
+    Champion validation (``config.validation_cases`` > 0): after the last
+    generation, ``validation`` (the same simulator on that many validation
+    fitness cases, never training ones) re-evaluates the best so far and the
+    last generation's top ``config.validation_candidates``; the result's
+    ``champion`` is the best of them on validation (written to
+    ``champion.sexpr`` and ``validation.json``).  It is a pure function of the
+    final checkpoint, so a resumed run picks the same champion.
     """
     if not isinstance(config, GPConfig):
         raise TypeError(f"config must be a GPConfig, got {type(config).__name__}")
+    if config.validation_cases and validation is None:
+        raise ValueError("config.validation_cases > 0 needs a validation fitness function")
     rng = make_rng(seed)
     path = None
     if out_dir is not None:
@@ -443,8 +524,10 @@ def run(config: GPConfig, fitness: FitnessFunction, seed: int, out_dir: Path | s
         _write_records(out_dir, history, tree.to_sexpr(best_codes))  # repair a crash between writes
         start = state.generation + 1
         if start >= config.generations:
+            champion = _champion(config, validation, state.population, state.raw, best_codes, best_raw,
+                                 state.generation, out_dir)
             return RunResult(tree.to_sexpr(best_codes), best_codes, best_raw, float(adjusted(best_raw)),
-                             best_gen, tuple(history), start, int(seed), True, out_dir)
+                             best_gen, tuple(history), start, int(seed), True, out_dir, champion)
         population = breed(rng, state.population, state.raw, config).population
     else:
         if path is not None:
@@ -480,5 +563,18 @@ def run(config: GPConfig, fitness: FitnessFunction, seed: int, out_dir: Path | s
         if g + 1 < config.generations:
             population = breed(rng, population, result.raw, config).population
 
+    champion = _champion(config, validation, population, result.raw, best_codes, best_raw,
+                         config.generations - 1, out_dir)
     return RunResult(tree.to_sexpr(best_codes), best_codes, float(best_raw), float(adjusted(best_raw)),
-                     best_gen, tuple(history), config.generations, int(seed), False, out_dir)
+                     best_gen, tuple(history), config.generations, int(seed), False, out_dir, champion)
+
+
+def _champion(config, validation, population, raw, best_codes, best_raw, generation, out_dir) -> Champion | None:
+    if not config.validation_cases:
+        return None
+    champ = validate_champion(validation, population, raw, best_codes, best_raw,
+                              config.validation_candidates, generation, config.validation_cases)
+    if out_dir is not None:
+        ckpt.atomic_write_text(out_dir / "validation.json", json.dumps(champ.to_json(), indent=1) + "\n")
+        ckpt.atomic_write_text(out_dir / "champion.sexpr", champ.program + "\n")
+    return champ

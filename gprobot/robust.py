@@ -432,6 +432,52 @@ class RobustFitness:
         })
 
 
+# --------------------------------------------------------------------------- champion validation
+#: key mixed with the run's seed for the validation start poses (so they are not any other draw's)
+VALIDATION_POSE_KEY = 0x7A1D
+
+
+def validation_poses(world, n: int, seed: int) -> np.ndarray:
+    """``n`` validation start poses (n, 3) drawn from the run's ``seed``: jittered copies of the
+    environment's start poses (the gap recorder's jitter, as the transfer tests use), never one of them."""
+    from .gap.recorder import start_poses
+    from .sim.world import load_world
+    world = load_world(world) if isinstance(world, str) else world
+    if not (isinstance(n, (int, np.integer)) and n >= 1):
+        raise ValueError(f"validation needs n >= 1 start poses, got {n!r}")
+    key = int(np.random.SeedSequence([int(seed), VALIDATION_POSE_KEY]).generate_state(1)[0])
+    k = len(world.start_poses)
+    poses = start_poses(world, k + int(n), key)[k:]
+    same = (np.abs(poses[:, None, :] - world.start_poses[None, :, :]).max(axis=2) == 0).any(axis=1)
+    if same.any():
+        raise ValueError(f"environment {world.name!r}: no room to jitter start pose(s) for validation")
+    return poses
+
+
+def validation_fitness(settings: dict, world, cfg, seed: int, threads: int | None = None, memo: bool = True,
+                       robot=None, sonar=None):
+    """The fitness of a run's settings on ``cfg.validation_cases`` validation start poses: the same
+    simulator (effects, preset, seed) or the same robust configuration set and rule; None when off."""
+    from .config import RobotConfig, SonarConfig
+    from .sim.simulator import Simulator
+    from .sim.world import load_world
+    if not cfg.validation_cases:
+        return None
+    world = load_world(world) if isinstance(world, str) else world
+    poses = validation_poses(world, cfg.validation_cases, seed)
+    try:
+        if settings.get("robust"):
+            cs = from_json(settings["robust"], settings["robust_configurations"], settings.get("robust_kinds"))
+            return RobustFitness(cs, settings.get("robust_rule", DEFAULT_RULE), world, cases=poses, robot=robot,
+                                 sonar=sonar, base_effects=settings.get("effects", "none"), fitness=cfg.fitness,
+                                 seed=seed, threads=threads, memo=memo)
+        return Simulator(world, cases=poses, robot=robot or RobotConfig(), sonar=sonar or SonarConfig(),
+                         effects=settings.get("effects", "none"), fitness=cfg.fitness, seed=seed, threads=threads,
+                         memo=memo)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+
+
 # --------------------------------------------------------------------------- the evolve command's seam
 def cli_settings(spec: str | None, rule: str | None, seed: int) -> dict:
     """The run-settings entries of ``--robust SPEC --robust-rule RULE`` ({} without ``--robust``).

@@ -37,6 +37,14 @@ def register(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robust-rule", metavar="RULE", default=None,
                    help="with --robust: aggregate the configurations' fitness by mean, worst or qP "
                         "(default: q0.25: good in 3 of 4 configurations)")
+    p.add_argument("--validate", type=int, default=None, metavar="N",
+                   help="champion validation: re-evaluate the last generation's top "
+                        f"{GPConfig.validation_candidates} and the best so far on N fresh start poses "
+                        "(never training ones; same simulator or robust set) and report the best there as the "
+                        f"champion (default: {GPConfig.validation_cases}, off; docs/gp.md)")
+    p.add_argument("--validate-candidates", type=int, default=None, metavar="K",
+                   help=f"with --validate: how many of the last generation to re-evaluate "
+                        f"(default: {GPConfig.validation_candidates})")
     p.add_argument("--resume", metavar="DIR",
                    help="continue the run in DIR with the settings stored there (give no other settings)")
     p.add_argument("--robot", metavar="URL",
@@ -52,7 +60,8 @@ def register(p: argparse.ArgumentParser) -> None:
 
 
 _SETTING_FLAGS = ("sim", "env", "fitness_cases", "fitness", "effects", "population", "generations", "elitism",
-                  "seed", "out", "robot", "robot_time_limit", "robot_time_scale", "robust", "robust_rule")
+                  "seed", "out", "robot", "robot_time_limit", "robot_time_scale", "robust", "robust_rule",
+                  "validate", "validate_candidates")
 
 
 def _check_resume_alone(args) -> None:
@@ -77,6 +86,17 @@ def _settings_from(args) -> tuple:
         overrides["generations"] = args.generations
     if args.elitism is not None:
         overrides["elitism"] = args.elitism
+    from ..config import MAX_VALIDATION_CASES
+    if args.validate is not None and not 0 <= args.validate <= MAX_VALIDATION_CASES:
+        raise UsageError(f"--validate N takes 0 (off) to {MAX_VALIDATION_CASES} validation cases, got {args.validate}")
+    if args.validate_candidates is not None and args.validate_candidates < 1:
+        raise UsageError(f"--validate-candidates K must be at least 1, got {args.validate_candidates}")
+    if args.validate_candidates is not None and not args.validate:
+        raise UsageError("--validate-candidates goes with --validate N (N >= 1)")
+    if args.validate is not None:
+        overrides["validation_cases"] = args.validate
+    if args.validate_candidates is not None:
+        overrides["validation_candidates"] = args.validate_candidates
     try:
         cfg = dataclasses.replace(cfg, **overrides)
     except ValueError as exc:
@@ -93,6 +113,8 @@ def _settings_from(args) -> tuple:
     settings = {"sim": preset.name, "env": args.env, "effects": format_spec(parse_spec(args.effects)), "robot": args.robot,
                 "robot_time_limit_s": args.robot_time_limit, "robot_time_scale": args.robot_time_scale}
     seed = DEFAULT_SEED if args.seed is None else args.seed
+    if cfg.validation_cases and args.robot:
+        raise UsageError("--validate re-evaluates in the simulator; it cannot go with --robot")
     if args.robust is not None and args.robot:
         raise UsageError("--robust evaluates in the simulator; it cannot go with --robot")
     if args.robust is not None and preset.name != "default":
@@ -130,6 +152,16 @@ def _fitness_for(settings: dict, cfg, seed: int, threads, out_dir: Path, memo: b
         raise UsageError(str(exc)) from None
 
 
+def _validation_for(settings: dict, cfg, seed: int, threads, memo: bool = True):
+    """Champion validation's fitness (None when ``cfg.validation_cases`` is 0)."""
+    if not cfg.validation_cases or settings.get("robot"):
+        return None
+    from .. import robust
+    world = common.load_world_or_fail(settings["env"])
+    preset = common.sim_preset_or_fail(settings.get("sim", "default"))
+    return robust.validation_fitness(settings, world, cfg, seed, threads, memo, robot=preset.robot, sonar=preset.sonar)
+
+
 def run(args: argparse.Namespace) -> int:
     from .. import checkpoint as ckpt
     from .. import evolve
@@ -152,6 +184,7 @@ def run(args: argparse.Namespace) -> int:
         except OSError as exc:
             raise UsageError(f"cannot create run directory {out_dir}: {exc.strerror or exc}") from None
     fitness = _fitness_for(settings, cfg, seed, args.threads, out_dir, memo=not args.no_memo)
+    validation = _validation_for(settings, cfg, seed, args.threads, memo=not args.no_memo)
 
     from tqdm import tqdm
     bar = tqdm(total=cfg.generations, initial=state.generation + 1 if args.resume else 0, desc="generations",
@@ -165,7 +198,7 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     try:
         result = evolve.run(cfg, fitness, seed, out_dir, resume=bool(args.resume), progress=progress,
-                            settings=None if args.resume else settings)
+                            settings=None if args.resume else settings, validation=validation)
     finally:
         bar.close()
         close = getattr(fitness, "close", None)     # the robot fitness holds a serial link
@@ -201,6 +234,13 @@ def _summary(result, cfg, settings, seed, out_dir: Path, wall_s: float) -> None:
     print(f"last gen  best adjusted {last['best_adjusted']:.4f}, mean adjusted {last['mean_adjusted']:.4f}, "
           f"mean size {last['mean_size']:.1f}" +
           (f", mean survival {last['mean_survival_s']:.1f} s" if "mean_survival_s" in last else ""))
+    champ = result.champion
+    if champ is not None:
+        where = "the best so far" if champ.index == 0 else f"candidate {champ.index} of the last generation's top {len(champ.candidates) - 1}"
+        print(f"champion  {common.shorten(champ.program, SHOWN_PROGRAM_CHARS)}")
+        print(f"          {where}; validation raw {champ.validation_raw:.6f} on {champ.validation_cases} fresh start "
+              f"poses (best so far: {champ.validation_raw_all[0]:.6f}), training raw {champ.training_raw:.6f}")
     if wall_s > 0:
-        print(f"time      {wall_s:.1f} s")
-    print(f"records   {out_dir}/stats.jsonl, {out_dir}/best.sexpr, {out_dir}/checkpoint.npz")
+        print(f"time      {wall_s:.1f} s" + (f" (champion validation {champ.seconds:.2f} s of it)" if champ else ""))
+    print(f"records   {out_dir}/stats.jsonl, {out_dir}/best.sexpr, {out_dir}/checkpoint.npz"
+          + (f", {out_dir}/champion.sexpr, {out_dir}/validation.json" if champ else ""))
