@@ -21,6 +21,8 @@ its null differs from the nominal simulator in details only) and ``bridge``
     python experiments/gap_blind_validation.py --generator both --small  # a smaller honest sample
     python experiments/gap_blind_validation.py --generator bridge      # end to end through the bridge
     python experiments/gap_blind_validation.py --quick                 # CI smoke (< 60 s)
+    python experiments/gap_blind_validation.py --generator foreign --cases 10,15 --no-transfer
+                                          # some cases of the full plan (*_cases.json, per-case closure)
 
 The cases (record + diagnose each) are independent tasks on Dask (:mod:`gprobot.runner`,
 ``--workers``/``--scheduler``, docs/cluster.md), each seeded by its case and cached one
@@ -410,15 +412,20 @@ def validate(generator: str, a, out: Path) -> dict:
     t0 = time.perf_counter()
     if a.from_results:
         prev = json.loads(Path(a.from_results).read_text())
-        results = prev["cases"]
+        results = [r for r in prev["cases"] if a.cases is None or r["case"] in a.cases]
         t0 -= prev["score"].get("cases_elapsed_s", 0.0)
     else:
         from gprobot import runner
         cache = Path(a.cache) if a.cache else ROOT / "runs" / "gap_blind_validation_cache"
         scheduler = a.scheduler or (runner.INLINE if a.workers == 1 else None)
-        results = runner.run_tasks(case_task, case_tasks(generator, a.quick, a.seed, a.small, runs, T), cache=cache,
+        tasks = case_tasks(generator, a.quick, a.seed, a.small, runs, T)
+        if a.cases is not None:
+            tasks = [tasks[i] for i in a.cases]
+        results = runner.run_tasks(case_task, tasks, cache=cache,
                                    desc=f"{generator} pseudo-realities", unit="case", scheduler=scheduler,
                                    workers=a.workers, threads=1)
+    if a.cases is not None:
+        return cases_table(results, out / f"results{suffix}_cases.json")
     sc = score(results)
     sc["cases_elapsed_s"] = time.perf_counter() - t0
     sc["settings"] = {"generator": generator, "quick": a.quick, "small": a.small, "seed": a.seed,
@@ -449,6 +456,24 @@ def validate(generator: str, a, out: Path) -> dict:
     return sc
 
 
+#: the closure levels :func:`cases_table` prints per case
+CASE_LEVELS = ("sonar_mean_abs_m", "survival_gap_s", "fitness_gap", "path_distance_m")
+
+
+def cases_table(results: list[dict], path: Path) -> dict:
+    """Some cases of a plan (``--cases``): each case's spec and held-out closure (before ->
+    after, reduction), written to ``path`` and printed; no score (a subset is no sample)."""
+    rows = [{"case": r["case"], "truth": r["truth"].get("effect_list"), "verdict": r["verdict"], "spec": r["spec"],
+             "closure": {k: r["closure"][k] for k in CASE_LEVELS if k in r["closure"]}} for r in results]
+    path.write_text(json.dumps({"cases": rows, "results": results}, indent=1, default=float) + "\n")
+    for row in rows:
+        print(f"case {row['case']}: {row['verdict']}; truth {row['truth']}; spec {row['spec']}")
+        for k, v in row["closure"].items():
+            red = "-" if v["reduction"] is None else f"{100 * v['reduction']:.0f} %"
+            print(f"    {k:18s} {v['before']:.4g} -> {v['after']:.4g} ({red})")
+    return {"cases": rows}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="CI smoke: a handful of cases, short runs (*_quick files)")
@@ -470,7 +495,20 @@ def main(argv=None) -> int:
                          "(default runs/gap_blind_validation_cache)")
     ap.add_argument("--from-results", default=None, metavar="FILE",
                     help="re-score the cases of an earlier results file (no new diagnoses) and redo the figures")
+    ap.add_argument("--cases", default=None, metavar="I,J,...",
+                    help="only these cases of the plan (0-based): their specs and closure in "
+                         "OUT/results[_GEN]_cases.json, no score, no figures")
     a = ap.parse_args(argv)
+    if a.cases is not None:
+        try:
+            a.cases = [int(c) for c in a.cases.split(",") if c.strip()]
+        except ValueError:
+            ap.error(f"--cases takes case numbers separated by commas, got {a.cases!r}")
+        n = len(PLANS["foreign" if a.generator == "both" else a.generator](a.quick, a.seed, a.small))
+        if not a.cases or any(not 0 <= c < n for c in a.cases):
+            ap.error(f"--cases: the plan has cases 0..{n - 1}, got {a.cases}")
+        if a.generator == "both":
+            ap.error("--cases takes one generator: give --generator gprobot, foreign or bridge")
     if a.workers is not None and a.workers < 1:
         ap.error(f"--workers must be at least 1, got {a.workers}")
     out = Path(a.out)
