@@ -18,12 +18,18 @@ diagnose them blind (logs only), evolve, and test every best individual 10 times
 pseudo-reality (10 jittered start poses that are not training poses, as the paper tested its best
 10 times, 8 of 10 surviving).
 
+Champion validation (``--validate N``, ``docs/gp.md``): every GP run of every set, nominal
+included, re-evaluates its best so far and its last generation's top 10 on N validation start
+poses in its own training simulator (or robust set and rule) and its champion there is the set's
+controller; the training best-of-run is tested too, so the two selections compare run by run.
+
 Statistics: per pseudo-reality, robust against nominal, a two-sided Fisher exact test on the
 pooled test runs and an exact permutation test on the per-run survival counts (the GP run is the
 unit of replication; ``scipy.stats``); across pseudo-realities, a paired sign-flip permutation test
 on the per-reality survival shares (the pseudo-reality is the unit).
 
-    python experiments/robust_transfer.py                 # the reduced run committed (see docs/robust.md)
+    python experiments/robust_transfer.py --validate 10 --seeds 8   # the run committed (see docs/robust.md)
+    python experiments/robust_transfer.py                 # the reduced run before champion validation
     python experiments/robust_transfer.py --full          # the issue's size (hours on 2 cores)
     python experiments/robust_transfer.py --quick         # CI smoke: *_quick files
 
@@ -158,7 +164,7 @@ def test_in(program: str, reality: dict, T: float, seed: int) -> list[bool]:
 
 
 def evolve_task(t: dict) -> dict:
-    """One GP run (plain or robust); its best tested in the pseudo-realities of ``t["test_in"]``."""
+    """One GP run (plain or robust); its best (and champion) tested in the pseudo-realities of ``t["test_in"]``."""
     from gprobot import robust
     from gprobot.config import GPConfig, RobotConfig
     from gprobot.evolve import run
@@ -168,17 +174,30 @@ def evolve_task(t: dict) -> dict:
     T = t["time_limit_s"]
     robot = RobotConfig(time_limit_s=T)
     t0 = time.perf_counter()
+    cfg = GPConfig(population=t["population"], generations=t["generations"], fitness_cases=t["cases"],
+                   validation_cases=t.get("validate", 0))
     if t["configurations"] is None:
         fit = Simulator(world, cases=t["cases"], robot=robot, effects=t["sim_spec"], seed=t["gp_seed"], threads=1)
+        run_settings = {"effects": t["sim_spec"]}
     else:
         cs = robust.from_json(t["method"], t["configurations"])
         fit = robust.RobustFitness(cs, t["rule"], world, cases=t["cases"], robot=robot, seed=t["gp_seed"], threads=1)
-    res = run(GPConfig(population=t["population"], generations=t["generations"], fitness_cases=t["cases"]),
-              fit, seed=t["gp_seed"])
+        run_settings = {"robust": t["method"], "robust_configurations": t["configurations"], "robust_rule": t["rule"]}
+    validation = robust.validation_fitness(run_settings, world, cfg, t["gp_seed"], threads=1, robot=robot)
+    res = run(cfg, fit, seed=t["gp_seed"], validation=validation)
     evolve_s = time.perf_counter() - t0
     tests = {r["key"]: test_in(res.best_program, r, T, t["test_seed"]) for r in t["test_in"]}
-    return {"best": res.best_program, "best_raw": res.best_raw, "tests": tests, "evolve_s": evolve_s,
-            "configurations": 1 if t["configurations"] is None else len(t["configurations"])}
+    out = {"best": res.best_program, "best_raw": res.best_raw, "tests": tests, "evolve_s": evolve_s,
+           "configurations": 1 if t["configurations"] is None else len(t["configurations"])}
+    if res.champion is not None:
+        ch = res.champion
+        same = ch.program == res.best_program
+        out.update({"champion": ch.program, "champion_index": ch.index, "validation_s": ch.seconds,
+                    "champion_validation_raw": ch.validation_raw, "best_validation_raw": float(ch.validation_raw_all[0]),
+                    "best_tests": tests,
+                    "tests": tests if same else {r["key"]: test_in(ch.program, r, T, t["test_seed"])
+                                                 for r in t["test_in"]}})
+    return out
 
 
 def task(t: dict) -> dict:
@@ -232,7 +251,38 @@ def summarise(reals: list[dict], diags: dict, runs: dict, st: dict) -> dict:
              for r in reals]
         across[m] = {"mean_difference_in_survival_share": float(np.mean(d)), "paired_permutation_p": _common.paired_p(d),
                      "realities_better": int(sum(x > 0 for x in d)), "realities_worse": int(sum(x < 0 for x in d))}
-    return {"table": table, "per_reality": tests, "across_realities": across}
+    out = {"table": table, "per_reality": tests, "across_realities": across}
+    if st.get("validate"):
+        out["selection"] = selection(reals, runs, st)
+    return out
+
+
+def selection(reals: list[dict], runs: dict, st: dict) -> dict:
+    """Champion (picked on validation) against the training best-of-run of the same GP runs, per set.
+
+    Over the (pseudo-reality, run) pairs of a set: test runs survived and pairs with >= 8/10 for
+    each; and, the GP run being the unit (a nominal run's one program is tested in every
+    reality), a paired sign-flip permutation test on the per-run differences in survived tests.
+    """
+    out = {}
+    for m in METHODS:
+        ch, be, per_run = [], [], {}
+        for s in range(st["seeds"]):
+            for r in reals:
+                res = runs[(m, r["key"], s)]
+                c, b = res["tests"][r["key"]].count(True), res["best_tests"][r["key"]].count(True)
+                ch.append(c)
+                be.append(b)
+                key = (s, None if len(res["tests"]) > 1 else r["key"])
+                per_run.setdefault(key, [0, res["champion"] != res["best"]])[0] += c - b
+        d = [v[0] for v in per_run.values()]
+        out[m] = {"champion_survived": int(sum(ch)), "best_survived": int(sum(be)), "tests": TEST_RUNS * len(ch),
+                  "champion_pairs_with_8_of_10": int(sum(c >= PASS for c in ch)),
+                  "best_pairs_with_8_of_10": int(sum(b >= PASS for b in be)), "pairs": len(ch),
+                  "runs_where_champion_differs": int(sum(v[1] for v in per_run.values())), "runs": len(per_run),
+                  "runs_better": int(sum(x > 0 for x in d)), "runs_worse": int(sum(x < 0 for x in d)),
+                  "paired_permutation_p_per_run": _common.paired_p(d)}
+    return out
 
 
 # --------------------------------------------------------------------------- the run
@@ -240,21 +290,35 @@ def main(argv=None) -> int:
     ap = _common.parser(__doc__.splitlines()[0])
     ap.add_argument("--full", action="store_true", help="the issue's size: 8 seeds, pop 75, 20 generations, ...")
     ap.add_argument("--tiny", action="store_true", help=argparse_suppress())
+    ap.add_argument("--validate", type=int, default=0, metavar="N",
+                    help="champion validation on N start poses in every set's GP runs (docs/gp.md; default 0: off)")
+    ap.add_argument("--seeds", type=int, default=None, metavar="K",
+                    help="GP runs per set (default: the size's, 4 reduced, 8 full)")
+    ap.add_argument("--cache", type=Path, default=None, metavar="DIR",
+                    help="task cache (default: runs/robust_transfer_<size>[_v<N>]_cache)")
     if not any(a.dest == "scheduler" for a in ap._actions):
         ap.add_argument("--scheduler", default=None, metavar="ADDRESS",
                         help="an existing Dask cluster (tcp://HOST:PORT), or 'inline' (no Dask)")
     a = ap.parse_args(argv)
     size = "tiny" if a.tiny else "quick" if a.quick else "full" if a.full else "reduced"
     st = settings(size)
+    if a.validate < 0 or (a.seeds is not None and a.seeds < 1):
+        ap.error("--validate takes N >= 0 and --seeds K >= 1")
+    st["validate"] = a.validate
+    if a.seeds is not None:
+        st["seeds"] = a.seeds
     reals = realities(st, a.seed)
     gp_seeds = [a.seed * 100 + k + 1 for k in range(st["seeds"])]
     test_seed = a.seed * 1000 + 17
     name = "robust_transfer_quick" if size in ("tiny", "quick") else "robust_transfer"
-    cache = Path(a.out if size == "tiny" else _common.ROOT / "runs") / f"{name}_{size}_cache"
+    cache = a.cache or Path(a.out if size == "tiny" else _common.ROOT / "runs") / \
+        f"{name}_{size}{f'_v{a.validate}' if a.validate else ''}_cache"
     scheduler = a.scheduler or ("inline" if (a.workers or 2) == 1 else None)
     from gprobot import robust, runner
     t0 = time.perf_counter()
     common = {k: st[k] for k in ("population", "generations", "cases", "time_limit_s", "rule")}
+    if st["validate"]:                # only then: the tasks of runs without validation keep their cache keys
+        common["validate"] = st["validate"]
     dtasks = [{"task": "diagnose", **{k: r[k] for k in ("generator", "spec", "seed")},
                "log_runs": st["log_runs"], "log_s": st["log_s"]} for r in reals]
     dres = runner.run_tasks(task, dtasks, cache=cache, desc="diagnoses", scheduler=scheduler, workers=a.workers)
@@ -295,6 +359,11 @@ def main(argv=None) -> int:
            "elapsed_s": elapsed,
            "timing": {m: float(np.median([res["evolve_s"] for (mm, _, _), res in zip(keys, eres) if mm == m]))
                       for m in METHODS}}
+    if st["validate"]:
+        doc["validation_timing"] = {m: float(np.median([res["validation_s"] for (mm, _, _), res in zip(keys, eres)
+                                                        if mm == m])) for m in METHODS}
+        doc["best_of_run_programs"] = {f"{m}|{rk or '*'}|{s}": res["best"] for (m, rk, s), res in zip(keys, eres)}
+        doc["best_programs"] = {f"{m}|{rk or '*'}|{s}": res["champion"] for (m, rk, s), res in zip(keys, eres)}
     _common.write_json(a.out / f"{name}.json", doc)
     md = table_markdown(doc)
     (a.out / f"{name}_table.md").write_text(md)
@@ -337,6 +406,16 @@ def table_markdown(doc: dict) -> str:
     for m, v in doc["across_realities"].items():
         lines.append(f"| {m} | {v['mean_difference_in_survival_share']:+.3f} | {v['realities_better']} / "
                      f"{v['realities_worse']} | {v['paired_permutation_p']:.3g} |")
+    if doc.get("selection"):
+        lines.append("")
+        lines.append("| controller set | champion: survived, pairs >= 8/10 | best-of-run: survived, pairs >= 8/10 | "
+                     "runs where they differ | runs better / worse | paired permutation p (per run) |")
+        lines.append("|---|---|---|---|---|---|")
+        for m, v in doc["selection"].items():
+            lines.append(f"| {m} | {v['champion_survived']}/{v['tests']}, {v['champion_pairs_with_8_of_10']}/{v['pairs']} | "
+                         f"{v['best_survived']}/{v['tests']}, {v['best_pairs_with_8_of_10']}/{v['pairs']} | "
+                         f"{v['runs_where_champion_differs']}/{v['runs']} | {v['runs_better']} / {v['runs_worse']} | "
+                         f"{v['paired_permutation_p_per_run']:.3g} |")
     return "\n".join(lines) + "\n"
 
 
@@ -357,7 +436,8 @@ def figure(doc: dict, path: Path) -> None:
     ax.set_xticks(range(len(reals)), [f"{r['key']}\n{r['diagnosis']['verdict']}" for r in reals], fontsize=6)
     st = doc["settings"]
     ax.set_title(f"test runs survived in each pseudo-reality ({st['seeds']} GP runs x {TEST_RUNS} tests; pop "
-                 f"{st['population']}, {st['generations']} gen, {st['time_limit_s']:.0f} s cases)", fontsize=7)
+                 f"{st['population']}, {st['generations']} gen, {st['time_limit_s']:.0f} s cases"
+                 + (f"; champions validated on {st['validate']} poses" if st.get("validate") else "") + ")", fontsize=7)
     fig.colorbar(im, ax=ax, label="% survived")
     fig.tight_layout()
     plot.save(fig, path)

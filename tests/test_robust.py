@@ -267,8 +267,13 @@ def test_experiment_smoke(tmp_path, monkeypatch):
     import robust_transfer
     monkeypatch.setenv("NUMBA_NUM_THREADS", str(numba.config.NUMBA_NUM_THREADS))
     monkeypatch.setattr(robust_transfer, "diagnose_task", lambda t: dict(CANNED_DIAGNOSIS))
-    assert robust_transfer.main(["--tiny", "--out", str(tmp_path), "--workers", "1"]) == 0
+    assert robust_transfer.main(["--tiny", "--out", str(tmp_path), "--workers", "1", "--validate", "2"]) == 0
     doc = json.loads((tmp_path / "robust_transfer_quick.json").read_text())
+    for m in robust_transfer.METHODS:        # champion validation in every set, nominal included
+        v = doc["selection"][m]
+        assert v["champion_survived"] <= v["tests"] and v["best_survived"] <= v["tests"]
+        assert 0 <= v["runs_where_champion_differs"] <= v["runs"] and 0 <= v["paired_permutation_p_per_run"] <= 1
+    assert set(doc["validation_timing"]) == set(robust_transfer.METHODS)
     assert [r["method"] for r in doc["table"]] == list(robust_transfer.METHODS)
     assert {r["generator"] for r in doc["realities"]} == {"gprobot", "foreign"}
     for r in doc["table"]:
