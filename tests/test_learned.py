@@ -227,3 +227,22 @@ def test_an_identified_library_effect_wins(tmp_path):
     doc = diagnosis.diagnose([d], learned_out=tmp_path / "l.npz").doc
     assert doc["verdict"] == "identified" and doc["effects"][0]["name"] == "specular"
     assert doc["model_used"] == "library" and not doc["learned"]["used"] and not (tmp_path / "l.npz").exists()
+
+
+def test_healthy_sonars_along_a_wall_are_not_taken_for_stuck(tmp_path):
+    """A sonar square to a wall the robot drives along reads nearly the same all the time,
+    while the simulator at the noisy logged poses spreads by the pose noise: that is not a
+    stuck sonar, and the learned model must leave its readings to the simulator."""
+    from gprobot.gap import recorder
+    d = tmp_path / "logs"
+    recorder.record(PROGS, fx_mod.parse_spec("dead_sonar:sonar=12"), 2, d, seed=10, time_limit_s=60.0)
+    ls = replay.load_logs([d])
+    train, held, _ = diagnosis.split_runs(ls)
+    tables, _ = learn.fit(ls, train, (), parts=("sensing",), pose_sigma=(0.005, 0.005))
+    fx1 = np.concatenate([fx_mod.pack(()), L.pack_tail(tables)])
+    rows = ls.rows(held)
+    S = replay.predict_sonar(ls, fx_mod.pack(()), rows)
+    E = learn.expected_readings(ls, fx1, rows)
+    healthy = np.arange(24) != 11
+    assert np.mean(np.abs(E[:, healthy] - S[:, healthy]) < 0.01) > 0.99
+    assert np.mean(E[:, 11] >= MAXR - 0.01) > 0.95              # and the dead one is still read as dead

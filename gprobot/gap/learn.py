@@ -211,10 +211,13 @@ def fit_sensing(ls: replay.LogSet, rows: np.ndarray, base_fx: np.ndarray, tables
            ls.rp[kernel.RP_RADIUS], ls.rp[kernel.RP_MAX_TR], fx, cells)
     mode, resid = _sources(Lg, S, maxr)
     null = pose_sigma[0] > 0.0 or pose_sigma[1] > 0.0
+    pose_spread = None
     if null:
         rng = np.random.default_rng([seed, 0x1EA2])
         P = ls.poses[rows] + rng.normal(size=(len(rows), 3)) * np.array([pose_sigma[0], pose_sigma[0], pose_sigma[1]])
-        mode_n, _ = _sources(S, replay.predict_sonar_at(ls, base_fx, rows, P), maxr)
+        S_null = replay.predict_sonar_at(ls, base_fx, rows, P)
+        mode_n, _ = _sources(S, S_null, maxr)
+        pose_spread = (S_null - S).ravel()        # what the pose noise alone does to a reading
     # back off from (sonar, range, incidence, neighbours) to (sonar, range, neighbours), (sonar, range),
     # then over all sonars (range, incidence, neighbours), (range): never across range bins, since
     # a residual means something only at its range
@@ -237,7 +240,7 @@ def fit_sensing(ls: replay.LogSet, rows: np.ndarray, base_fx: np.ndarray, tables
     spread_r = np.array([np.subtract(*np.quantile(resid[own[:, i], i], [0.875, 0.125])) if own[:, i].sum() > 10
                          else 0.0 for i in range(ns)])
     odd_sonar = ((mode == L.MODE_ABS).mean(axis=0) > 0.5) | (spread_L < 0.5 * spread_r)
-    m_flat, res_flat, L_flat = mode.ravel(), resid.ravel(), Lg.ravel()
+    m_flat, res_flat, L_flat, S_flat = mode.ravel(), resid.ravel(), Lg.ravel(), S.ravel()
     lost = L_flat >= maxr - 1e-6
     # consecutive periods of one log (flat index k and k - 24: the same sonar, the step before)
     n_sonar_shift = ns
@@ -248,48 +251,55 @@ def fit_sensing(ls: replay.LogSet, rows: np.ndarray, base_fx: np.ndarray, tables
     out = np.zeros((sizes[0], L.cell_stride(nq)))
     chosen = np.full(sizes[0], -1)
     for lev in range(n_levels):
-        key = levels[lev]
-        cnt = np.bincount(key, minlength=sizes[lev])
+        # the levels pooled over sonars leave the odd sonars out (their own bin, ``nk - 1``,
+        # never read): a dead sonar's readings say nothing about its healthy neighbours
+        nk = sizes[lev] + 1
+        key = levels[lev] if lev < 4 else np.where(odd_sonar[i_of], sizes[lev], levels[lev])
+        cnt = np.bincount(key, minlength=nk)
         far = m_flat == L.MODE_ABS
         # far from every source: absolute or a jump, whichever spreads less in this cell
-        _, iqr_abs = _iqr(key[far & ~lost], L_flat[far & ~lost], sizes[lev])
-        _, iqr_jump = _iqr(key[far & ~lost], res_flat[far & ~lost], sizes[lev])
+        _, iqr_abs = _iqr(key[far & ~lost], L_flat[far & ~lost], nk)
+        _, iqr_jump = _iqr(key[far & ~lost], res_flat[far & ~lost], nk)
         jump_cell = iqr_jump < iqr_abs
         m_lev = m_flat.copy()
         m_lev[far & ~lost & jump_cell[key]] = L.MODE_JUMP
-        # a cell whose readings spread less than their residuals about the own reading does not
-        # follow the geometry at all (a stuck sonar): its own-source readings are absolute too
+        # a cell whose readings spread much less than the simulated ones, which themselves spread
+        # beyond what the pose noise does to them, does not follow the geometry (a stuck sonar):
+        # its own-source readings are absolute too.  Where the geometry hardly changes (a sonar
+        # square to a wall the robot drives along) the simulated readings at the noisy logged
+        # poses spread only by the pose noise, and the cell is not stuck.
         own = m_flat == 0
-        _, iqr_L = _iqr(key[own], L_flat[own], sizes[lev])
-        _, iqr_r = _iqr(key[own], res_flat[own], sizes[lev])
-        stuck = iqr_L < 0.5 * iqr_r
+        _, iqr_L = _iqr(key[own], L_flat[own], nk)
+        _, iqr_S = _iqr(key[own], S_flat[own], nk)
+        _, iqr_p = _iqr(key[own], (res_flat if pose_spread is None else pose_spread)[own], nk)
+        stuck = (iqr_L < 0.5 * iqr_S) & (iqr_S > 2.0 * iqr_p)
         m_lev[own & stuck[key]] = L.MODE_ABS
-        pm = np.bincount(key * L.N_MODES + m_lev, minlength=sizes[lev] * L.N_MODES).reshape(sizes[lev], L.N_MODES)
+        pm = np.bincount(key * L.N_MODES + m_lev, minlength=nk * L.N_MODES).reshape(nk, L.N_MODES)
         probs_lev = pm / np.maximum(cnt, 1)[:, None]
         if null:
             mn = mode_n.ravel()
-            pn = np.bincount(key * L.N_MODES + mn, minlength=sizes[lev] * L.N_MODES).reshape(sizes[lev], L.N_MODES)
+            pn = np.bincount(key * L.N_MODES + mn, minlength=nk * L.N_MODES).reshape(nk, L.N_MODES)
             pn = pn / np.maximum(cnt, 1)[:, None]
             pn[:, L.MODE_JUMP] = pn[:, L.MODE_ABS] * jump_cell            # the null's far readings, split alike
             pn[:, L.MODE_ABS] *= ~jump_cell
             other = np.maximum(probs_lev[:, 1:] - pn[:, 1:], 0.0)
             probs_lev = np.concatenate([1.0 - other.sum(axis=1, keepdims=True), other], axis=1)
         near = m_lev < L.MODE_ABS
-        _, qr = _group_quantiles(key[near], res_flat[near], sizes[lev], nq)
+        _, qr = _group_quantiles(key[near], res_flat[near], nk, nq)
         med = 0.5 * (qr[:, nq // 2 - 1] + qr[:, nq // 2])
         qr = np.repeat(med[:, None], nq, axis=1)
         ab = m_lev == L.MODE_ABS
-        na, qa = _group_quantiles(key[ab], L_flat[ab], sizes[lev], nq)
+        na, qa = _group_quantiles(key[ab], L_flat[ab], nk, nq)
         qa[na == 0] = maxr
         jm = m_lev == L.MODE_JUMP
-        _, qj = _group_quantiles(key[jm], res_flat[jm], sizes[lev], nq)
+        _, qj = _group_quantiles(key[jm], res_flat[jm], nk, nq)
         # persistence: a source other than the own reading that comes back at the next
         # period far more often than independent draws would (a place, not a ping)
         pair = prev_ok & (key == np.roll(key, n_sonar_shift))
         m_prev = np.roll(m_lev, n_sonar_shift)
         hit = pair & (m_lev == m_prev) & (m_lev != 0)
-        npair = np.bincount(key[pair], minlength=sizes[lev])
-        stay = np.bincount(key[hit], minlength=sizes[lev]) / np.maximum(npair, 1)
+        npair = np.bincount(key[pair], minlength=nk)
+        stay = np.bincount(key[hit], minlength=nk) / np.maximum(npair, 1)
         indep = (probs_lev[:, 1:] ** 2).sum(axis=1)
         persistent = (npair >= MIN_CELL) & (stay > PERSIST_RATIO * indep) & (probs_lev[:, 1:].sum(axis=1) > 0.01)
         take = (chosen < 0) & ((cnt[full_keys[lev]] >= MIN_CELL) | (lev == n_levels - 1))
