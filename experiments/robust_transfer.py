@@ -285,6 +285,69 @@ def selection(reals: list[dict], runs: dict, st: dict) -> dict:
     return out
 
 
+# --------------------------------------------------------------------------- over-fitting check
+FRESH_POSE_SEED = 555     # the check's fresh start poses (recorder.start_poses); neither training nor test poses
+
+
+def training_configurations(doc: dict, method: str, reality: str | None) -> list:
+    """The simulator configurations a set's GP run was evolved in (``()`` is the nominal simulator)."""
+    from gprobot import robust
+    from gprobot.sim import effects as fx
+    st = doc["settings"]
+    r = next((x for x in doc["realities"] if x["key"] == reality), None)
+    if method == "nominal":
+        return [()]
+    if method == "corrected":
+        return [fx.parse_spec(r["diagnosis"]["spec"])]
+    if method == "robust-grid":
+        return list(robust.parse(st["grid"], st["seed"]).configurations)
+    if method == "robust-random":
+        return list(robust.parse(st["random"], st["seed"]).configurations)
+    return robust.diagnosis_draws(r["diagnosis"], st["diag_n"], st["seed"])
+
+
+def overfit_check(doc: dict, programs: str = "best_programs") -> dict:
+    """Each controller's survival share on the training poses and on 10 fresh poses in its own training
+    simulator(s), beside its test survivals in the pseudo-realities; Spearman correlations with the tests."""
+    from gprobot.config import RobotConfig
+    from gprobot.gap.recorder import start_poses
+    from gprobot.sim import kernel
+    from gprobot.sim.simulator import Simulator
+    from gprobot.sim.world import load_world
+    from gprobot.tree import Population
+    st = doc["settings"]
+    world = load_world("corridor")
+    robot = RobotConfig(time_limit_s=st["time_limit_s"])
+    n = len(world.start_poses)
+    poses = {"train": world.start_poses[:st["cases"]], "fresh": start_poses(world, n + TEST_RUNS, FRESH_POSE_SEED)[n:]}
+    cells = {row["method"]: row["cells"] for row in doc["table"]}
+    rows = []
+    for key, prog in doc[programs].items():
+        m, rk, s = key.split("|")
+        confs = training_configurations(doc, m, None if rk == "*" else rk)
+        share = {}
+        for name, ps in poses.items():
+            share[name] = float(np.mean([np.mean(Simulator(world, cases=ps, robot=robot, effects=c, seed=int(s), threads=1,
+                                                           memo=False).evaluate_cases(Population.from_sexprs([prog]))
+                                                 .reason[0] == kernel.REASON_TIME) for c in confs]))
+        tests = [cells[m][r["key"]]["per_run_survived"][st["gp_seeds"].index(int(s))] for r in doc["realities"]
+                 if rk == "*" or r["key"] == rk]
+        rows.append({"run": key, **share, "test": float(np.mean(tests)) / TEST_RUNS})
+    a = {k: np.array([r[k] for r in rows]) for k in ("train", "fresh", "test")}
+    full = a["train"] == 1
+    return {"rows": rows, "mean_train": float(a["train"].mean()), "mean_fresh": float(a["fresh"].mean()),
+            "mean_test": float(a["test"].mean()), "train_all_survived": int(full.sum()),
+            "fresh_when_train_all_survived": float(a["fresh"][full].mean()) if full.any() else None,
+            "spearman_fresh_test": _spearman(a["fresh"], a["test"]),
+            "spearman_train_test": _spearman(a["train"], a["test"])}
+
+
+def _spearman(x, y) -> float | None:
+    """Spearman's rho, None where one side is constant (undefined)."""
+    from scipy.stats import spearmanr
+    return None if np.ptp(x) == 0 or np.ptp(y) == 0 else float(spearmanr(x, y).statistic)
+
+
 # --------------------------------------------------------------------------- the run
 def main(argv=None) -> int:
     ap = _common.parser(__doc__.splitlines()[0])
@@ -294,12 +357,26 @@ def main(argv=None) -> int:
                     help="champion validation on N start poses in every set's GP runs (docs/gp.md; default 0: off)")
     ap.add_argument("--seeds", type=int, default=None, metavar="K",
                     help="GP runs per set (default: the size's, 4 reduced, 8 full)")
+    ap.add_argument("--check-overfit", type=Path, default=None, metavar="JSON",
+                    help="no runs: test the controllers of a finished run's JSON on 10 fresh start poses in their own "
+                         "training simulator and compare with their training cases and tests")
     ap.add_argument("--cache", type=Path, default=None, metavar="DIR",
                     help="task cache (default: runs/robust_transfer_<size>[_v<N>]_cache)")
     if not any(a.dest == "scheduler" for a in ap._actions):
         ap.add_argument("--scheduler", default=None, metavar="ADDRESS",
                         help="an existing Dask cluster (tcp://HOST:PORT), or 'inline' (no Dask)")
     a = ap.parse_args(argv)
+    if a.check_overfit:
+        import json
+        doc = json.loads(a.check_overfit.read_text())
+        out = {k: overfit_check(doc, k) for k in ("best_programs", "best_of_run_programs") if k in doc}
+        for k, v in out.items():
+            print(f"{k}: training cases survived {v['mean_train']:.2f}, fresh poses {v['mean_fresh']:.2f}, "
+                  f"tests {v['mean_test']:.2f}; all training cases survived by {v['train_all_survived']} of "
+                  f"{len(v['rows'])} (fresh {v['fresh_when_train_all_survived']}); Spearman with the tests: "
+                  f"fresh {v['spearman_fresh_test']}, training {v['spearman_train_test']}")
+        _common.write_json(a.out / "robust_transfer_overfit.json", out)
+        return 0
     size = "tiny" if a.tiny else "quick" if a.quick else "full" if a.full else "reduced"
     st = settings(size)
     if a.validate < 0 or (a.seeds is not None and a.seeds < 1):

@@ -274,6 +274,12 @@ def test_experiment_smoke(tmp_path, monkeypatch):
         assert v["champion_survived"] <= v["tests"] and v["best_survived"] <= v["tests"]
         assert 0 <= v["runs_where_champion_differs"] <= v["runs"] and 0 <= v["paired_permutation_p_per_run"] <= 1
     assert set(doc["validation_timing"]) == set(robust_transfer.METHODS)
+    chk = robust_transfer.overfit_check(doc)          # the champions on training and fresh poses
+    assert len(chk["rows"]) == len(doc["best_programs"])
+    assert all(0 <= r[k] <= 1 for r in chk["rows"] for k in ("train", "fresh", "test"))
+    nominal = next(r for r in chk["rows"] if r["run"].startswith("nominal|"))
+    assert nominal["test"] == np.mean(doc["table"][0]["cells"]["g0-single"]["per_run_survived"][:1] +
+                                      doc["table"][0]["cells"]["f0-single"]["per_run_survived"][:1]) / 10
     assert [r["method"] for r in doc["table"]] == list(robust_transfer.METHODS)
     assert {r["generator"] for r in doc["realities"]} == {"gprobot", "foreign"}
     for r in doc["table"]:
