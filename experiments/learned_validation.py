@@ -194,7 +194,10 @@ def score(results: list[dict], transfers: list[dict]) -> dict:
     for i, r in enumerate(results):
         lrn = r["learned"]
         row = {"case": i, "generator": r["generator"], "kind": r["kind"], "spec": r["spec"], "verdict": r["verdict"],
-               "named": r["named"], "learned_used": bool(lrn.get("used")), "reality_floor": r.get("reality_floor")}
+               "named": r["named"], "learned_fitted": bool(lrn.get("used")),
+               # adopted: the diagnosis made it the correction (it helped the training runs' behaviour)
+               "learned_used": bool(lrn.get("used") and lrn.get("adopted", True)),
+               "reality_floor": r.get("reality_floor")}
         lib = r["library_closure"]
         row["library"] = {k: red(lib, k) for k in ("survival_gap_s", "fitness_gap", "sonar_mean_abs_m",
                                                    "path_distance_m")}
@@ -203,6 +206,7 @@ def score(results: list[dict], transfers: list[dict]) -> dict:
                                                                        "sonar_mean_abs_m", "path_distance_m",
                                                                        "rank_correlation")}
         if lrn.get("used"):
+            row["readings"] = (lrn.get("fit") or {}).get("readings")
             lv = lrn["closure_heldout"]
             row["learned"] = {k: red(lv, k) for k in ("survival_gap_s", "fitness_gap", "sonar_mean_abs_m",
                                                       "sonar_share_off_5cm", "path_distance_m",
@@ -217,13 +221,21 @@ def score(results: list[dict], transfers: list[dict]) -> dict:
             row["base"] = lrn.get("base")
         out["cases"].append(row)
     outside = [c for c in out["cases"] if c["kind"] == "outside"]
-    used = [c for c in outside if c["learned_used"]]
+    used = [c for c in outside if c["learned_fitted"]]
     out["outside_n"] = len(outside)
-    out["outside_learned_used"] = len(used)
+    out["outside_learned_fitted"] = len(used)
+    out["outside_learned_used"] = sum(c["learned_used"] for c in used)
+
+    def after(c, key):
+        """The corrected simulator's value: the learned one where the diagnosis adopted it,
+        else the library's (what a user would evolve in)."""
+        r = results[c["case"]]
+        lv = r["learned"]["closure_heldout"] if c["learned_used"] else r["library_closure"]
+        return (lv.get(key) or {}).get("after") or 0.0
 
     def pooled(key):
         b = sum((results[c["case"]]["library_closure"].get(key) or {}).get("before") or 0.0 for c in used)
-        a = sum((results[c["case"]]["learned"]["closure_heldout"].get(key) or {}).get("after") or 0.0 for c in used)
+        a = sum(after(c, key) for c in used)
         return None if b <= 1e-12 else 1.0 - a / b
     out["pooled_gap_closed_learned"] = {k: pooled(k) for k in ("survival_gap_s", "fitness_gap", "sonar_mean_abs_m")}
 
@@ -231,15 +243,18 @@ def score(results: list[dict], transfers: list[dict]) -> dict:
         """Closure of the part of the gap a model can close: (before - after) / (before - floor),
         the floor being the gap between two realisations of the reality (:func:`reality_floor`)."""
         b = sum((results[c["case"]]["library_closure"].get(key) or {}).get("before") or 0.0 for c in used)
-        a = sum((results[c["case"]]["learned"]["closure_heldout"].get(key) or {}).get("after") or 0.0 for c in used)
+        a = sum(after(c, key) for c in used)
         f = sum((results[c["case"]].get("reality_floor") or {}).get(key, 0.0) for c in used)
         return {"before_sum": b, "after_sum": a, "floor_sum": f,
                 "reducible_closed": None if b - f <= 1e-12 else (b - a) / (b - f)}
     out["pooled_reducible_gap_closed_learned"] = {k: pooled_reducible(k) for k in ("survival_gap_s", "fitness_gap")}
     material = [c for c in used if (c["before"]["survival_gap_s"] or 0.0) > 1.0]
     out["cases_with_survival_gap_over_1s"] = len(material)
+    def reduction(c, key):
+        b = (results[c["case"]]["library_closure"].get(key) or {}).get("before")
+        return None if not b or b <= 1e-12 else 1.0 - after(c, key) / b
     out["median_closed_material"] = {k: (None if not material else float(np.median(
-        [c["learned"][k] for c in material if c["learned"][k] is not None]))) for k in ("survival_gap_s", "fitness_gap")}
+        [v for c in material if (v := reduction(c, k)) is not None]))) for k in ("survival_gap_s", "fitness_gap")}
     lib = [c for c in out["cases"] if c["kind"] == "library"]
     out["library_cases"] = [{"spec": c["spec"], "verdict": c["verdict"], "named": c["named"],
                              "learned_used": c["learned_used"]} for c in lib]
@@ -311,7 +326,8 @@ def main(argv=None) -> int:
         seeds = range(a.seed + 1, a.seed + 1 + (a.transfer_seeds or (1 if q else 2)))
         ttasks = []
         for i, r in enumerate(results):
-            if r["kind"] != "outside" or not r["learned"].get("used") or not r["learned_npz_b64"]:
+            if r["kind"] != "outside" or not r["learned"].get("used") or not r["learned"].get("adopted", True) \
+                    or not r["learned_npz_b64"]:
                 continue
             for label in ("nominal", "corrected"):
                 for s in seeds:

@@ -198,9 +198,14 @@ def test_diagnose_falls_back_to_the_learned_effect_and_commands_take_it(dead_log
     out = tmp_path / "learned.npz"
     assert main(["diagnose", str(dead_logs), "--json", "--learned-out", str(out)]) == 0
     doc = json.loads(capsys.readouterr().out)
-    assert doc["verdict"] == "unexplained" and doc["model_used"] == "learned"
     lrn = doc["learned"]
-    assert lrn["used"] and lrn["parts_learned"] == ["sensing"] and out.is_file()
+    assert doc["verdict"] == "unexplained" and lrn["used"] and lrn["parts_learned"] == ["sensing"] and out.is_file()
+    # adopted as the correction only where it brings the training runs' behaviour closer
+    rd = lrn["fit"]["readings"]
+    g = rd["training_behaviour_gap_m"]
+    assert rd["chosen"] in ("draws", "point") and g[rd["chosen"]] == min(g["draws"], g["point"])
+    assert lrn["adopted"] == (g[rd["chosen"]] < g["base"])
+    assert doc["model_used"] == ("learned" if lrn["adopted"] else "library")
     assert lrn["file"] == str(out.resolve()) and lrn["spec"].endswith(f"learned:file={out.resolve()}")
     lv = lrn["closure_heldout"]
     for k in ("sonar_mean_abs_m", "motion_rms_heading_rad", "survival_gap_s", "fitness_gap", "path_distance_m",
@@ -246,3 +251,20 @@ def test_healthy_sonars_along_a_wall_are_not_taken_for_stuck(tmp_path):
     healthy = np.arange(24) != 11
     assert np.mean(np.abs(E[:, healthy] - S[:, healthy]) < 0.01) > 0.99
     assert np.mean(E[:, 11] >= MAXR - 0.01) > 0.95              # and the dead one is still read as dead
+
+
+def test_a_learned_dead_sonar_the_controller_reads_is_adopted_and_closes_the_behaviour(tmp_path):
+    """Sonar 16 (one of FR's) stuck at 0.6 m: the controllers turn differently; the learned
+    model reads it from the training runs, helps their behaviour, is adopted, and closes the
+    held-out behavioural gap."""
+    from gprobot.foreign import generate
+    d = tmp_path / "logs"
+    generate(PROGS, "dead_sonar:index=16,stuck_m=0.6", 2, d, seed=3, time_limit_s=30.0)
+    doc = diagnosis.diagnose([d]).doc
+    lrn = doc["learned"]
+    assert doc["verdict"] == "unexplained" and lrn["adopted"] and doc["model_used"] == "learned"
+    g = lrn["fit"]["readings"]["training_behaviour_gap_m"]
+    assert min(g["draws"], g["point"]) < 0.2 * g["base"]
+    lv = lrn["closure_heldout"]
+    assert lv["fitness_gap"]["before"] > 0.05 and lv["fitness_gap"]["after"] < 0.2 * lv["fitness_gap"]["before"]
+    assert lv["path_distance_m"]["after"] < 0.2 * lv["path_distance_m"]["before"]

@@ -31,6 +31,12 @@ TEST_POSE_SEED = 12345
 TEST_NOISE_SEED = 777
 
 
+def behaviour_gap_m(b: replay.Behaviour, speed_mps: float) -> float:
+    """One number for a behavioural gap (m): survival missed, as distance at the
+    nominal speed, plus the mean distance between logged and simulated paths."""
+    return float((np.abs(b.sim_survival_s - b.log_survival_s) * speed_mps + b.path_distance_m).mean())
+
+
 def _beh_summary(b: replay.Behaviour) -> dict:
     return {"survival_gap_s": float(np.abs(b.sim_survival_s - b.log_survival_s).mean()),
             "fitness_gap": float(np.abs(b.sim_raw - b.log_raw).mean()),

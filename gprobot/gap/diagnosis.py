@@ -130,12 +130,6 @@ def _survival_gap(b: replay.Behaviour) -> float:
     return float(np.abs(b.sim_survival_s - b.log_survival_s).mean())
 
 
-def behaviour_gap_m(b: replay.Behaviour, speed_mps: float) -> float:
-    """One number for a behavioural gap (m): survival missed, as distance at the
-    nominal speed, plus the mean distance between logged and simulated paths."""
-    return float((np.abs(b.sim_survival_s - b.log_survival_s) * speed_mps + b.path_distance_m).mean())
-
-
 def diagnose(paths: Sequence[str | Path], env: str | None = None, fitness: str = "sqrt", seed: int = 0,
              progress: bool = False, max_fit_rows: int = MAX_FIT_ROWS,
              tolerances: tolerance.Tolerances | None = None, learned: bool = True,
@@ -332,10 +326,10 @@ def diagnose(paths: Sequence[str | Path], env: str | None = None, fitness: str =
     clo, extra = closure.closure(ls, held, after_effects, rows, fitness=fitness, seed=seed)
     # one ranking across parts: how much of the held-out behavioural gap each effect explains
     v = ls.robot.speed_mps
-    g0 = behaviour_gap_m(extra["beh_before"], v)
+    g0 = closure.behaviour_gap_m(extra["beh_before"], v)
     for e, entry in zip(effects, named):
         b = replay.behaviour(ls, fx_mod.pack((e,)), held, seed=seed, fitness=fitness)
-        ge = behaviour_gap_m(b, v)
+        ge = closure.behaviour_gap_m(b, v)
         entry["behaviour_gap_explained_heldout"] = None if g0 <= 1e-12 else float(1.0 - ge / g0)
         entry["behaviour_gap_heldout_m"] = {"nominal": g0, "with_effect": ge}
     named.sort(key=lambda x: -(x.get("behaviour_gap_explained_heldout") or 0.0))
@@ -404,7 +398,7 @@ def diagnose(paths: Sequence[str | Path], env: str | None = None, fitness: str =
     doc["learned"] = learn.fallback(ls, parts, train, held, rows, after_effects, clo, out=learned_out,
                                     fitness=fitness, seed=seed, pose_sigma=(sig_xy, sig_th)) \
         if learned else {"used": False, "why": "off (--no-learned)", "file": None}
-    doc["model_used"] = "learned" if doc["learned"]["used"] else "library"
+    doc["model_used"] = "learned" if doc["learned"]["used"] and doc["learned"].get("adopted", True) else "library"
     bar.close()
     d = Diagnosis(doc, ls, train, held, after_effects, S_all, extra.get("sonar_after"), (rng_m, inc),
                   extra.get("beh_before"), extra.get("beh_after"), mres0, extra.get("motion_after"), extra)

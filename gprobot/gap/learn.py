@@ -12,6 +12,7 @@ the readings).
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import tempfile
 import time
@@ -472,6 +473,19 @@ def prediction_quality(ls: replay.LogSet, held: Sequence[int], fx: np.ndarray, r
     return out
 
 
+def mean_behaviour(ls: replay.LogSet, fx: np.ndarray, js: Sequence[int], seed: int = 0,
+                   fitness: str = "sqrt") -> tuple[replay.Behaviour, list]:
+    """Closed-loop re-runs of logs ``js`` under ``fx``, BEHAVIOUR_SEEDS noise seeds: a
+    stochastic model's prediction of a run is its mean over draws, not one draw.  Returns
+    the behaviour with the simulated survival, fitness and path distance averaged, and
+    the single draws."""
+    bs = [replay.behaviour(ls, fx, js, seed=seed + q, fitness=fitness) for q in range(BEHAVIOUR_SEEDS)]
+    mean = dataclasses.replace(bs[0], sim_survival_s=np.mean([b.sim_survival_s for b in bs], axis=0),
+                               sim_raw=np.mean([b.sim_raw for b in bs], axis=0),
+                               path_distance_m=np.mean([b.path_distance_m for b in bs], axis=0))
+    return mean, bs
+
+
 def levels(ls: replay.LogSet, held: Sequence[int], effects: Sequence[fx_mod.Effect], rows: np.ndarray,
            fitness: str = "sqrt", seed: int = 0) -> dict:
     """:func:`closure.closure` with the motion levels recomputed through the learned motion
@@ -479,12 +493,8 @@ def levels(ls: replay.LogSet, held: Sequence[int], effects: Sequence[fx_mod.Effe
     doc, _ = closure.closure(ls, held, effects, rows, fitness=fitness, seed=seed)
     fx1 = fx_mod.pack(tuple(effects))
     if L.on(fx1):
-        # a stochastic model's point prediction of a run is its mean over draws, not one draw
-        bs = [replay.behaviour(ls, fx1, held, seed=seed + q, fitness=fitness) for q in range(BEHAVIOUR_SEEDS)]
-        surv = np.mean([b.sim_survival_s for b in bs], axis=0)
-        raw = np.mean([b.sim_raw for b in bs], axis=0)
-        path = np.mean([b.path_distance_m for b in bs], axis=0)
-        b0 = bs[0]
+        bm, bs = mean_behaviour(ls, fx1, held, seed, fitness)
+        surv, raw, path, b0 = bm.sim_survival_s, bm.sim_raw, bm.path_distance_m, bs[0]
         after = {"survival_gap_s": float(np.abs(surv - b0.log_survival_s).mean()),
                  "fitness_gap": float(np.abs(raw - b0.log_raw).mean()), "path_distance_m": float(path.mean())}
         for k, v in after.items():
@@ -511,6 +521,25 @@ def levels(ls: replay.LogSet, held: Sequence[int], effects: Sequence[fx_mod.Effe
 
 
 LEARNABLE = ("sensing", "motion")
+
+
+def _choose_readings(ls: replay.LogSet, train: Sequence[int], base: Sequence[fx_mod.Effect], tables: dict,
+                     fitness: str, seed: int) -> tuple[int, dict]:
+    """``(point_readings, info)``: draws (0) or point readings (1), by the training runs'
+    behavioural gap (:func:`closure.behaviour_gap_m`, mean over draws); the base
+    simulator's gap beside them says whether either helps the behaviour at all."""
+    v = ls.robot.speed_mps
+    fb = fx_mod.pack(tuple(base))
+    gap = {"base": closure.behaviour_gap_m(mean_behaviour(ls, fb, train, seed, fitness)[0], v)}
+    for name, point in (("draws", 0), ("point", 1)):
+        if tables.get("sensing") is None and point:
+            continue                    # no sensing tables: the two are the same
+        fx1 = _fx_with(fb, {**tables, "point_readings": point})
+        gap[name] = closure.behaviour_gap_m(mean_behaviour(ls, fx1, train, seed, fitness)[0], v)
+    point = int(gap.get("point", np.inf) < gap["draws"])
+    chosen = "point" if point else "draws"
+    return point, {"chosen": chosen, "training_behaviour_gap_m": gap,
+                   "helps_training_behaviour": bool(gap[chosen] < gap["base"])}
 
 
 def fallback(ls: replay.LogSet, parts: Sequence, train: Sequence[int], held: Sequence[int], rows: np.ndarray,
@@ -546,6 +575,9 @@ def fallback(ls: replay.LogSet, parts: Sequence, train: Sequence[int], held: Seq
             best = (b, t, i, score)
     base, tables, info = best[0], best[1], best[2]
     info["bases_tried"] = [fx_mod.format_spec(b) for b in bases]
+    # draws or point readings: whichever brings the closed loop of the TRAINING runs closer to
+    # their logs (a reading model can be right on average and still flip single decisions)
+    tables["point_readings"], info["readings"] = _choose_readings(ls, train, base, tables, fitness, seed)
     keep = out is not None
     tmpdir = None
     if not keep:
@@ -557,7 +589,14 @@ def fallback(ls: replay.LogSet, parts: Sequence, train: Sequence[int], held: Seq
         used = base + (eff,)
         lv = levels(ls, held, used, rows, fitness=fitness, seed=seed)
         lib_fx = fx_mod.pack(tuple(library_effects))
+        adopted = info["readings"]["helps_training_behaviour"]
         doc = {"used": True, "why": f"the library leaves the {' and '.join(unexplained)} part(s) unexplained",
+               # the corrected simulator is the learned one only where it brings the training runs'
+               # closed loop closer to their logs than the base simulator does
+               "adopted": adopted,
+               "why_not_adopted": None if adopted else
+               "it does not bring the training runs' behaviour closer than the base simulator "
+               f"({fx_mod.format_spec(base)}); the base stays the correction",
                "parts_learned": unexplained, "base": fx_mod.format_spec(base),
                "file": str(path) if keep else None,
                "spec": fx_mod.format_spec(used) if keep else None,
@@ -584,8 +623,16 @@ def summary_lines(doc: dict) -> list[str]:
         return []
     if not lrn.get("used"):
         return [f"  model used: library ({lrn.get('why')})"]
-    out = [f"  model used: learned ({lrn['why']}; base {lrn['base']})",
-           f"  learned effect: {lrn['spec'] or lrn.get('note')}"]
+    if lrn.get("adopted", True):
+        out = [f"  model used: learned ({lrn['why']}; base {lrn['base']})"]
+    else:
+        out = [f"  model used: library (a learned effect was fitted, not adopted: {lrn['why_not_adopted']})"]
+    out.append(f"  learned effect: {lrn['spec'] or lrn.get('note')}")
+    rd = (lrn.get("fit") or {}).get("readings")
+    if rd:
+        g = rd["training_behaviour_gap_m"]
+        out.append(f"  learned readings: {rd['chosen']} (training behavioural gap, m: "
+                   + ", ".join(f"{k} {v:.3g}" for k, v in g.items()) + ")")
     lv, lib = lrn["closure_heldout"], lrn["library_closure_heldout"]
     for k in ("survival_gap_s", "fitness_gap", "path_distance_m", "sonar_mean_abs_m"):
         if k in lv:

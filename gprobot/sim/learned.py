@@ -22,7 +22,10 @@ Model class: binned empirical conditional distributions (docs/learned.md says wh
   A reading is drawn with the project's counter-based hash
   (``pieces.hash_uniform``) of (seed, case, step, sonar) - or, for a cell whose
   source follows the place, of (seed, place, heading) - so runs do not depend
-  on thread count.
+  on thread count.  A file may instead ask for *point readings*
+  (``point_readings``): each reading from its cell's most probable source with the
+  median residual, deterministic; a reality that is itself deterministic (a material,
+  a dead sonar) is better matched so than by draws that flip single decisions.
 * **actuation** - the mean residual motion per period (along-track, lateral,
   heading) given the command history: the sign of this period's and the
   previous period's turn command and how many periods the command has been in
@@ -57,8 +60,8 @@ _N_PARAMS = TAIL_START
 
 # --- header of the packed tail (offsets relative to the tail's start) -----------
 H_MAGIC, H_VERSION, H_NS, H_NR, H_NI, H_NN, H_NQ, H_SENS, H_MOT, H_REDGES, H_IEDGES, H_NB_MARGIN, \
-    H_NC, H_CEDGES, H_MAXR, H_NB_BINS = range(16)
-N_HEADER = 16
+    H_NC, H_CEDGES, H_MAXR, H_NB_BINS, H_POINT = range(17)
+N_HEADER = 17
 
 N_MODES = 7            # sources of a reading: self, i-1, i+1, i-2, i+2, absolute, self + a jump
 MODE_SELF, MODE_ABS, MODE_JUMP = 0, 5, 6
@@ -152,6 +155,22 @@ def _quantile(fx, at, nq, u):
 
 
 @numba.njit(cache=True, nogil=True)
+def point_u(fx, at):
+    """The uniform that :func:`draw_reading` maps to the cell's most probable source (the
+    centre of its share): with it and u_q = 0.5, the cell's point reading."""
+    lo = 0.0
+    acc = 0.0
+    best = -1.0
+    for m in range(N_MODES):
+        p = fx[at + m]
+        if p > best:
+            best = p
+            lo = acc
+        acc += p
+    return lo + 0.5 * best
+
+
+@numba.njit(cache=True, nogil=True)
 def draw_reading(fx, sim, i, cell, u_mode, u_q):
     """One reading of sonar i from its cell's distribution (two uniforms in (0, 1))."""
     b = _N_PARAMS
@@ -202,6 +221,9 @@ def sense(world, x, y, th, rays, rp_radius, rp_max_tr, fx, seed, case_key, step,
     for i in range(n):
         inc = axis_incidence(world, x, y, c, s, rays, i, rp_radius, rp_max_tr)
         cell = sensing_cell(fx, sim, i, inc)
+        if fx[b + H_POINT] > 0.5:          # point readings: the most probable source, the median
+            readings[i] = draw_reading(fx, sim, i, cell, point_u(fx, base + cell * stride), 0.5)
+            continue
         if fx[base + cell * stride + stride - 1] > 0.5:
             u1 = pieces.hash_uniform(seed, qx, qy, qt * n + i, 23)
             u2 = pieces.hash_uniform(seed, qx, qy, qt * n + i, 24)
@@ -282,6 +304,7 @@ def pack_tail(t: dict) -> np.ndarray:
     h[H_NC] = len(cedges) + 1
     h[H_MAXR] = t["max_reading_m"]
     h[H_NB_BINS] = t["neighbour_bins"]
+    h[H_POINT] = float(t.get("point_readings", 0))
     n = N_HEADER
 
     def put(a):
@@ -308,6 +331,7 @@ def save(path: str | Path, tables: dict, meta: dict) -> Path:
               and v is not None}
     scal = {k: tables[k] for k in ("n_sonars", "neighbour_bins", "n_quantiles", "neighbour_margin_m",
                                    "max_reading_m")}
+    scal["point_readings"] = int(tables.get("point_readings", 0))
     doc = {"format": FORMAT, "version": VERSION, **scal, "meta": meta}
     tmp = path.with_name(path.name + ".tmp.npz")
     np.savez(tmp, __doc__=np.array(json.dumps(doc)), **arrays)
@@ -333,6 +357,7 @@ def load(path: str | Path) -> tuple[dict, dict]:
                          f"(format {doc.get('format')!r}, version {doc.get('version')!r})")
     t = {k: doc[k] for k in ("n_sonars", "neighbour_bins", "n_quantiles", "neighbour_margin_m",
                              "max_reading_m")}
+    t["point_readings"] = int(doc.get("point_readings", 0))     # files before it: draws
     t.update({"sensing": None, "motion": None, **arrays})
     return t, doc.get("meta", {})
 
