@@ -175,7 +175,8 @@ def evolve_task(t: dict) -> dict:
     robot = RobotConfig(time_limit_s=T)
     t0 = time.perf_counter()
     cfg = GPConfig(population=t["population"], generations=t["generations"], fitness_cases=t["cases"],
-                   validation_cases=t.get("validate", 0))
+                   validation_cases=t.get("validate", 0),
+                   validation_candidates=t.get("validate_candidates", GPConfig.validation_candidates))
     if t["configurations"] is None:
         fit = Simulator(world, cases=t["cases"], robot=robot, effects=t["sim_spec"], seed=t["gp_seed"], threads=1)
         run_settings = {"effects": t["sim_spec"]}
@@ -355,6 +356,8 @@ def main(argv=None) -> int:
     ap.add_argument("--tiny", action="store_true", help=argparse_suppress())
     ap.add_argument("--validate", type=int, default=0, metavar="N",
                     help="champion validation on N start poses in every set's GP runs (docs/gp.md; default 0: off)")
+    ap.add_argument("--validate-candidates", type=int, default=None, metavar="K",
+                    help="with --validate: the last generation's top K re-evaluated (default: GPConfig's, 10)")
     ap.add_argument("--seeds", type=int, default=None, metavar="K",
                     help="GP runs per set (default: the size's, 4 reduced, 8 full)")
     ap.add_argument("--check-overfit", type=Path, default=None, metavar="JSON",
@@ -382,6 +385,10 @@ def main(argv=None) -> int:
     if a.validate < 0 or (a.seeds is not None and a.seeds < 1):
         ap.error("--validate takes N >= 0 and --seeds K >= 1")
     st["validate"] = a.validate
+    if a.validate_candidates is not None:
+        if a.validate_candidates < 1 or not a.validate:
+            ap.error("--validate-candidates takes K >= 1 and goes with --validate N")
+        st["validate_candidates"] = a.validate_candidates
     if a.seeds is not None:
         st["seeds"] = a.seeds
     reals = realities(st, a.seed)
@@ -389,13 +396,15 @@ def main(argv=None) -> int:
     test_seed = a.seed * 1000 + 17
     name = "robust_transfer_quick" if size in ("tiny", "quick") else "robust_transfer"
     cache = a.cache or Path(a.out if size == "tiny" else _common.ROOT / "runs") / \
-        f"{name}_{size}{f'_v{a.validate}' if a.validate else ''}_cache"
+        f"{name}_{size}{f'_v{a.validate}' if a.validate else ''}{f'k{a.validate_candidates}' if a.validate_candidates else ''}_cache"
     scheduler = a.scheduler or ("inline" if (a.workers or 2) == 1 else None)
     from gprobot import robust, runner
     t0 = time.perf_counter()
     common = {k: st[k] for k in ("population", "generations", "cases", "time_limit_s", "rule")}
     if st["validate"]:                # only then: the tasks of runs without validation keep their cache keys
         common["validate"] = st["validate"]
+    if st.get("validate_candidates"):
+        common["validate_candidates"] = st["validate_candidates"]
     dtasks = [{"task": "diagnose", **{k: r[k] for k in ("generator", "spec", "seed")},
                "log_runs": st["log_runs"], "log_s": st["log_s"]} for r in reals]
     dres = runner.run_tasks(task, dtasks, cache=cache, desc="diagnoses", scheduler=scheduler, workers=a.workers)
