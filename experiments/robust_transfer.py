@@ -331,8 +331,11 @@ def overfit_check(doc: dict, programs: str = "best_programs") -> dict:
             share[name] = float(np.mean([np.mean(Simulator(world, cases=ps, robot=robot, effects=c, seed=int(s), threads=1,
                                                            memo=False).evaluate_cases(Population.from_sexprs([prog]))
                                                  .reason[0] == kernel.REASON_TIME) for c in confs]))
-        tests = [cells[m][r["key"]]["per_run_survived"][st["gp_seeds"].index(int(s))] for r in doc["realities"]
-                 if rk == "*" or r["key"] == rk]
+        if programs == "best_of_run_programs":      # the training best of a run that tested its champion
+            tests = list(doc["best_of_run_tests"][key].values())
+        else:
+            tests = [cells[m][r["key"]]["per_run_survived"][st["gp_seeds"].index(int(s))] for r in doc["realities"]
+                     if rk == "*" or r["key"] == rk]
         rows.append({"run": key, **share, "test": float(np.mean(tests)) / TEST_RUNS})
     a = {k: np.array([r[k] for r in rows]) for k in ("train", "fresh", "test")}
     full = a["train"] == 1
@@ -449,6 +452,8 @@ def main(argv=None) -> int:
         doc["validation_timing"] = {m: float(np.median([res["validation_s"] for (mm, _, _), res in zip(keys, eres)
                                                         if mm == m])) for m in METHODS}
         doc["best_of_run_programs"] = {f"{m}|{rk or '*'}|{s}": res["best"] for (m, rk, s), res in zip(keys, eres)}
+        doc["best_of_run_tests"] = {f"{m}|{rk or '*'}|{s}": {k: v.count(True) for k, v in res["best_tests"].items()}
+                                    for (m, rk, s), res in zip(keys, eres)}
         doc["best_programs"] = {f"{m}|{rk or '*'}|{s}": res["champion"] for (m, rk, s), res in zip(keys, eres)}
     _common.write_json(a.out / f"{name}.json", doc)
     md = table_markdown(doc)
