@@ -226,7 +226,7 @@ def record_bridge(programs: Sequence[str], effects: Sequence[fx.Effect] | str, r
            # of the base, not a hidden effect (fx.SonarLag, docs/gap.md)
            "timing_effects": [fx.SonarLag().spec()],
            "effect_list": [{"name": e.name, "in_library": e.in_library, **e.magnitudes()} for e in effects],
-           "seed": int(seed), "noise_seed": int(ns), "tracker_sigma": None if tracker_sigma is None else list(tracker_sigma),
+           "seed": int(seed), "tracker_sigma": None if tracker_sigma is None else list(tracker_sigma),
            "logs": [q.name for q in paths], **(truth_extra or {})}
     truth_path = Path(truth_path) if truth_path is not None else log_dir.with_name(log_dir.name + ".truth.json")
     truth_mod.seal(doc, truth_path)
