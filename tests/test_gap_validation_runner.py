@@ -60,3 +60,23 @@ def test_bridge_quick_same_cases_on_a_cluster_inline_and_from_the_cache(tmp_path
     gv.main(base + ["--workers", "1", "--out", str(tmp_path / "c"), "--cache", str(tmp_path / "ca")])
     assert a == _cases(tmp_path / "c", "results_bridge_quick.json")
     assert len(list((tmp_path / "ca").glob("*.json"))) == len(cached)
+
+
+def test_some_cases_of_a_plan_give_their_closure_and_no_score(tmp_path):
+    """--cases with --from-results: the asked cases' specs and held-out closure, as the results
+    file holds them (the before/after tables of docs/gap.md); a case outside the plan is a usage error."""
+    gv = _module()
+    src = Path(gv.ROOT) / "docs" / "gap" / "results_foreign.json"
+    assert gv.main(["--generator", "foreign", "--cases", "15,10", "--from-results", str(src),
+                    "--out", str(tmp_path)]) == 0
+    got = json.loads((tmp_path / "results_foreign_cases.json").read_text())
+    full = {c["case"]: c for c in json.loads(src.read_text())["cases"]}
+    assert sorted(r["case"] for r in got["cases"]) == [10, 15]
+    for r in got["cases"]:
+        assert r["spec"] == full[r["case"]]["spec"]
+        assert r["closure"]["fitness_gap"] == full[r["case"]]["closure"]["fitness_gap"]
+    assert not (tmp_path / "results_foreign.json").exists()             # no score over a subset
+    for bad in ("999", "x", ""):
+        with pytest.raises(SystemExit) as e:
+            gv.main(["--generator", "foreign", "--cases", bad, "--out", str(tmp_path)])
+        assert e.value.code == 2
