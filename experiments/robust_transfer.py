@@ -58,6 +58,9 @@ PROGS = ["(IFLTE FR FL TL TR)",
          "(IFLTE BL FL FL TL)"]
 METHODS = ("nominal", "corrected", "robust-grid", "robust-random", "robust-diagnosis")
 ROBUST = ("robust-grid", "robust-random", "robust-diagnosis")
+#: the margin rule checked beside the plain champion (docs/robust.md): switch from the best so far
+#: only for a validation gain above this (raw fitness); fixed from seeds 101-108 before 109-116 ran
+MARGIN_RAW = 0.05
 
 #: the grids: 2 (3 in --full) magnitudes of the effects that cost the nominal bests most in
 #: docs/gap.md's transfer experiment (the reduced run uses the 4 of latency x turn gain)
@@ -267,22 +270,27 @@ def selection(reals: list[dict], runs: dict, st: dict) -> dict:
     """
     out = {}
     for m in METHODS:
-        ch, be, per_run = [], [], {}
+        ch, be, mg, per_run = [], [], [], {}
         for s in range(st["seeds"]):
             for r in reals:
                 res = runs[(m, r["key"], s)]
                 c, b = res["tests"][r["key"]].count(True), res["best_tests"][r["key"]].count(True)
                 ch.append(c)
                 be.append(b)
+                mg.append(c if res["best_validation_raw"] - res["champion_validation_raw"] > MARGIN_RAW else b)
                 key = (s, None if len(res["tests"]) > 1 else r["key"])
-                per_run.setdefault(key, [0, res["champion"] != res["best"]])[0] += c - b
+                v = per_run.setdefault(key, [0, res["champion"] != res["best"], 0])
+                v[0] += c - b
+                v[2] += mg[-1] - b
         d = [v[0] for v in per_run.values()]
         out[m] = {"champion_survived": int(sum(ch)), "best_survived": int(sum(be)), "tests": TEST_RUNS * len(ch),
                   "champion_pairs_with_8_of_10": int(sum(c >= PASS for c in ch)),
                   "best_pairs_with_8_of_10": int(sum(b >= PASS for b in be)), "pairs": len(ch),
                   "runs_where_champion_differs": int(sum(v[1] for v in per_run.values())), "runs": len(per_run),
                   "runs_better": int(sum(x > 0 for x in d)), "runs_worse": int(sum(x < 0 for x in d)),
-                  "paired_permutation_p_per_run": _common.paired_p(d)}
+                  "paired_permutation_p_per_run": _common.paired_p(d),
+                  "margin_survived": int(sum(mg)), "margin_pairs_with_8_of_10": int(sum(x >= PASS for x in mg)),
+                  "margin_vs_best_paired_p_per_run": _common.paired_p([v[2] for v in per_run.values()])}
     return out
 
 

@@ -273,6 +273,9 @@ def test_experiment_smoke(tmp_path, monkeypatch):
         v = doc["selection"][m]
         assert v["champion_survived"] <= v["tests"] and v["best_survived"] <= v["tests"]
         assert 0 <= v["runs_where_champion_differs"] <= v["runs"] and 0 <= v["paired_permutation_p_per_run"] <= 1
+        assert 0 <= v["margin_survived"] <= v["tests"] and 0 <= v["margin_vs_best_paired_p_per_run"] <= 1
+        if v["runs_where_champion_differs"] == 0:      # nothing to switch: all three picks are one program
+            assert v["margin_survived"] == v["best_survived"] == v["champion_survived"]
     assert set(doc["validation_timing"]) == set(robust_transfer.METHODS)
     chk = robust_transfer.overfit_check(doc)          # the champions on training and fresh poses
     assert len(chk["rows"]) == len(doc["best_programs"])
