@@ -238,27 +238,33 @@ def fisher_exact(a: int, b: int, c: int, d: int) -> float:
     return float(fisher([[int(a), int(b)], [int(c), int(d)]], alternative="two-sided").pvalue)
 
 
+#: seed of the permutation tests' Monte Carlo resampling (used only where the exact test has more
+#: than 100,000 splits), so that a re-summary of the same results gives the same p
+PERMUTATION_SEED = 0
+
+
 def permutation_p(x, y) -> float:
     """Two-sided permutation p of the difference of means of two independent samples (scipy's
-    ``permutation_test``; exact up to 100,000 splits, so exact for the few GP runs per arm here)."""
+    ``permutation_test``; exact up to 100,000 splits, else 100,000 seeded resamples)."""
     import numpy as np
     from scipy.stats import permutation_test
     x, y = np.asarray(x, float), np.asarray(y, float)
     if np.ptp(np.concatenate([x, y])) == 0:
         return 1.0
     return float(permutation_test((x, y), lambda a, b: np.mean(a) - np.mean(b), n_resamples=100_000,
-                                  alternative="two-sided").pvalue)
+                                  alternative="two-sided", random_state=PERMUTATION_SEED).pvalue)
 
 
 def paired_p(d) -> float:
-    """Two-sided sign-flip permutation p of the mean of paired differences (scipy; exact for few pairs)."""
+    """Two-sided sign-flip permutation p of the mean of paired differences (scipy; exact up to 16
+    pairs, else 100,000 seeded resamples)."""
     import numpy as np
     from scipy.stats import permutation_test
     d = np.asarray(d, float)
     if not np.any(d):
         return 1.0
     return float(permutation_test((d,), np.mean, permutation_type="samples", n_resamples=100_000,
-                                  alternative="two-sided").pvalue)
+                                  alternative="two-sided", random_state=PERMUTATION_SEED).pvalue)
 
 
 def count_summary(k: int, n: int, paper_k: int | None = None, paper_n: int | None = None) -> dict:

@@ -35,6 +35,17 @@ def test_permutation_test_exact_values():
     assert c.paired_p([1.0, 2.0, 3.0]) == pytest.approx(2 / 8)
 
 
+def test_permutation_tests_too_large_for_exact_are_repeatable():
+    """16 + 16 runs (6e8 splits) and 20 pairs (1e6 sign patterns) are resampled: seeded, so a
+    re-summary of the same results gives the same p, and near the exact value."""
+    c = experiment_scripts.load("_common")
+    x, y = list(range(16)), [v + 3 for v in range(16)]
+    assert c.permutation_p(x, y) == c.permutation_p(x, y)
+    assert 0.05 < c.permutation_p(x, y) < 0.15
+    d = [1.0] * 17 + [-1.0] * 3
+    assert c.paired_p(d) == c.paired_p(d) == pytest.approx(0.0026, abs=0.0006)   # exact: 2 * 1351 / 2**20 = 0.00258
+
+
 def _run(out: Path, workers: int, cache: Path | None = None) -> dict:
     subprocess.run([sys.executable, str(SCRIPT), "--quick", "--out", str(out), "--workers", str(workers),
                     "--cache", str(cache or out / "cache")],
