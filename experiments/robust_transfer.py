@@ -371,6 +371,8 @@ def main(argv=None) -> int:
                     help="with --validate: the last generation's top K re-evaluated (default: GPConfig's, 10)")
     ap.add_argument("--seeds", type=int, default=None, metavar="K",
                     help="GP runs per set (default: the size's, 4 reduced, 8 full)")
+    ap.add_argument("--generations", type=int, default=None, metavar="G",
+                    help="GP generations per run (default: the size's, 15 reduced, 20 full)")
     ap.add_argument("--check-overfit", type=Path, default=None, metavar="JSON",
                     help="no runs: test the controllers of a finished run's JSON on 10 fresh start poses in their own "
                          "training simulator and compare with their training cases and tests")
@@ -402,6 +404,10 @@ def main(argv=None) -> int:
         st["validate_candidates"] = a.validate_candidates
     if a.seeds is not None:
         st["seeds"] = a.seeds
+    if a.generations is not None:
+        if a.generations < 1:
+            ap.error("--generations takes G >= 1")
+        st["generations"] = a.generations
     reals = realities(st, a.seed)
     gp_seeds = [a.seed * 100 + k + 1 for k in range(st["seeds"])]
     test_seed = a.seed * 1000 + 17
