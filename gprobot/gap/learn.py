@@ -494,19 +494,18 @@ def levels(ls: replay.LogSet, held: Sequence[int], effects: Sequence[fx_mod.Effe
     fx1 = fx_mod.pack(tuple(effects))
     if L.on(fx1):
         bm, bs = mean_behaviour(ls, fx1, held, seed, fitness)
-        surv, raw, path, b0 = bm.sim_survival_s, bm.sim_raw, bm.path_distance_m, bs[0]
-        after = {"survival_gap_s": float(np.abs(surv - b0.log_survival_s).mean()),
-                 "fitness_gap": float(np.abs(raw - b0.log_raw).mean()), "path_distance_m": float(path.mean())}
-        for k, v in after.items():
+        surv = bm.sim_survival_s
+        after = closure._beh_summary(bm)          # the closure's own levels, of the mean over draws
+        for k in ("survival_gap_s", "fitness_gap", "path_distance_m"):
             lv = doc["levels"][k]
-            lv["after"] = v
-            lv["reduction"] = closure._reduction(lv["before"], v)
-        doc["levels"]["rank_correlation"]["after"] = closure.spearman(surv, b0.log_survival_s)
+            lv["after"] = after[k]
+            lv["reduction"] = closure._reduction(lv["before"], after[k])
+        doc["levels"]["rank_correlation"]["after"] = after["rank_correlation"]
         # the gap a perfect model would still show against one realisation of a random reality:
         # its own draws' mean absolute deviation from their mean (here: the learned model's)
         floor = float(np.mean([np.abs(b.sim_survival_s - surv).mean() for b in bs]))
         doc["behaviour"]["after_mean_over_draws"] = {"draws": BEHAVIOUR_SEEDS, "sim_survival_s": surv.tolist(),
-                                                     "log_survival_s": b0.log_survival_s.tolist(),
+                                                     "log_survival_s": bm.log_survival_s.tolist(),
                                                      "draw_spread_survival_s": floor}
     if L.motion_on(fx1):
         mask = np.isin(ls.log_of, list(held))
