@@ -226,6 +226,10 @@ def score(results: list[dict], transfers: list[dict]) -> dict:
     out["outside_learned_fitted"] = len(used)
     out["outside_learned_used"] = sum(c["learned_used"] for c in used)
 
+    def before(c, key):
+        """The nominal simulator's value (the diagnosis's closure before any effect)."""
+        return (results[c["case"]]["library_closure"].get(key) or {}).get("before") or 0.0
+
     def after(c, key):
         """The corrected simulator's value: the learned one where the diagnosis adopted it,
         else the library's (what a user would evolve in)."""
@@ -234,7 +238,7 @@ def score(results: list[dict], transfers: list[dict]) -> dict:
         return (lv.get(key) or {}).get("after") or 0.0
 
     def pooled(key):
-        b = sum((results[c["case"]]["library_closure"].get(key) or {}).get("before") or 0.0 for c in used)
+        b = sum(before(c, key) for c in used)
         a = sum(after(c, key) for c in used)
         return None if b <= 1e-12 else 1.0 - a / b
     out["pooled_gap_closed_learned"] = {k: pooled(k) for k in ("survival_gap_s", "fitness_gap", "sonar_mean_abs_m")}
@@ -242,7 +246,7 @@ def score(results: list[dict], transfers: list[dict]) -> dict:
     def pooled_reducible(key):
         """Closure of the part of the gap a model can close: (before - after) / (before - floor),
         the floor being the gap between two realisations of the reality (:func:`reality_floor`)."""
-        b = sum((results[c["case"]]["library_closure"].get(key) or {}).get("before") or 0.0 for c in used)
+        b = sum(before(c, key) for c in used)
         a = sum(after(c, key) for c in used)
         f = sum((results[c["case"]].get("reality_floor") or {}).get(key, 0.0) for c in used)
         return {"before_sum": b, "after_sum": a, "floor_sum": f,
@@ -250,9 +254,10 @@ def score(results: list[dict], transfers: list[dict]) -> dict:
     out["pooled_reducible_gap_closed_learned"] = {k: pooled_reducible(k) for k in ("survival_gap_s", "fitness_gap")}
     material = [c for c in used if (c["before"]["survival_gap_s"] or 0.0) > 1.0]
     out["cases_with_survival_gap_over_1s"] = len(material)
+
     def reduction(c, key):
-        b = (results[c["case"]]["library_closure"].get(key) or {}).get("before")
-        return None if not b or b <= 1e-12 else 1.0 - after(c, key) / b
+        b = before(c, key)
+        return None if b <= 1e-12 else 1.0 - after(c, key) / b
     out["median_closed_material"] = {k: (None if not material else float(np.median(
         [v for c in material if (v := reduction(c, k)) is not None]))) for k in ("survival_gap_s", "fitness_gap")}
     lib = [c for c in out["cases"] if c["kind"] == "library"]
