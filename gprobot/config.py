@@ -153,6 +153,25 @@ class GPConfig:
             raise ValueError(f"GPConfig.duplicate_retries must be an integer >= 0, got {self.duplicate_retries!r}")
 
 
+#: how a robust run's configurations get their fitness-case start poses (``RobustConfig.poses``)
+ROBUST_POSES = ("shared", "per-configuration")
+
+
+@dataclass(frozen=True)
+class RobustConfig:
+    """Robust evaluation across simulator configurations (``gprobot evolve --robust``, docs/robust.md)."""
+
+    #: ``shared``: every configuration runs the same fitness cases (the environment's first start
+    #: poses); ``per-configuration``: configuration 0 runs those, each further configuration its own
+    #: jittered start poses drawn from the run's seed, cycling through all the environment's start
+    #: positions (K configurations x C cases see K x C poses at the cost of K x C)
+    poses: str = "shared"
+
+    def __post_init__(self) -> None:
+        if self.poses not in ROBUST_POSES:
+            raise ValueError(f"RobustConfig.poses must be one of {ROBUST_POSES}, got {self.poses!r}")
+
+
 @dataclass(frozen=True)
 class SimPreset:
     """A named simulator setting (``--sim NAME``): the robot, the sonar beam and the environment.
