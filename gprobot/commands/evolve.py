@@ -37,6 +37,10 @@ def register(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robust-rule", metavar="RULE", default=None,
                    help="with --robust: aggregate the configurations' fitness by mean, worst or qP "
                         "(default: q0.25: good in 3 of 4 configurations)")
+    p.add_argument("--robust-poses", choices=("shared", "per-configuration"), default=None,
+                   help="with --robust: every configuration on the same fitness cases (shared, the default) or "
+                        "each configuration on its own jittered start poses from the seed, cycling through all "
+                        "the environment's start positions (per-configuration; docs/robust.md)")
     p.add_argument("--validate", type=int, default=None, metavar="N",
                    help="champion validation: re-evaluate the last generation's top "
                         f"{GPConfig.validation_candidates} and the best so far on N fresh start poses "
@@ -61,7 +65,7 @@ def register(p: argparse.ArgumentParser) -> None:
 
 _SETTING_FLAGS = ("sim", "env", "fitness_cases", "fitness", "effects", "population", "generations", "elitism",
                   "seed", "out", "robot", "robot_time_limit", "robot_time_scale", "robust", "robust_rule",
-                  "validate", "validate_candidates")
+                  "robust_poses", "validate", "validate_candidates")
 
 
 def _check_resume_alone(args) -> None:
@@ -121,7 +125,7 @@ def _settings_from(args) -> tuple:
         raise UsageError("--robust runs its configurations around the default simulator; it cannot go with "
                          f"--sim {preset.name} yet")
     from .. import robust
-    settings.update(robust.cli_settings(args.robust, args.robust_rule, seed))
+    settings.update(robust.cli_settings(args.robust, args.robust_rule, seed, args.robust_poses))
     return settings, cfg, seed
 
 
