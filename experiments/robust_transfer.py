@@ -185,7 +185,8 @@ def evolve_task(t: dict) -> dict:
         run_settings = {"effects": t["sim_spec"]}
     else:
         cs = robust.from_json(t["method"], t["configurations"])
-        fit = robust.RobustFitness(cs, t["rule"], world, cases=t["cases"], robot=robot, seed=t["gp_seed"], threads=1)
+        fit = robust.RobustFitness(cs, t["rule"], world, cases=t["cases"], robot=robot, seed=t["gp_seed"], threads=1,
+                                   poses=t.get("robust_poses"))
         run_settings = {"robust": t["method"], "robust_configurations": t["configurations"], "robust_rule": t["rule"]}
     validation = robust.validation_fitness(run_settings, world, cfg, t["gp_seed"], threads=1, robot=robot)
     res = run(cfg, fit, seed=t["gp_seed"], validation=validation)
@@ -354,6 +355,77 @@ def overfit_check(doc: dict, programs: str = "best_programs") -> dict:
             "spearman_train_test": _spearman(a["train"], a["test"])}
 
 
+def ceiling_check(doc: dict) -> dict:
+    """The ceiling without a reality gap: every controller on the SAME 10 test start poses (and test noise
+    seed) as its tests, in its own training simulator(s) and in the nominal simulator.
+
+    A controller that fails the test poses here fails them for want of pose generalisation, not of
+    robustness; the share of runs passing (>= 8/10) here bounds what any reality can show."""
+    from gprobot.config import RobotConfig
+    from gprobot.sim import kernel
+    from gprobot.sim.simulator import Simulator
+    from gprobot.sim.world import load_world
+    from gprobot.tree import Population
+    st = doc["settings"]
+    world = load_world("corridor")
+    robot = RobotConfig(time_limit_s=st["time_limit_s"])
+    test_seed = st["seed"] * 1000 + 17                 # as main(): the tests' poses and noise seed
+    poses = test_poses(world, test_seed)
+    cells = {row["method"]: row["cells"] for row in doc["table"]}
+
+    def survived(prog, conf) -> int:
+        sim = Simulator(world, cases=poses, robot=robot, effects=conf, seed=test_seed + 1, threads=1, memo=False)
+        return int(np.sum(sim.evaluate_cases(Population.from_sexprs([prog])).reason[0] == kernel.REASON_TIME))
+
+    rows = []
+    for key, prog in doc["best_programs"].items():
+        m, rk, s = key.split("|")
+        confs = training_configurations(doc, m, None if rk == "*" else rk)
+        own = [survived(prog, c) for c in confs]
+        nominal = own[0] if m == "nominal" else survived(prog, ())
+        tests = {r["key"]: cells[m][r["key"]]["per_run_survived"][st["gp_seeds"].index(int(s))]
+                 for r in doc["realities"] if rk == "*" or r["key"] == rk}
+        rows.append({"run": key, "method": m, "own": own, "nominal": nominal, "tests": tests})
+    summary = {}
+    for m in METHODS:
+        rs = [r for r in rows if r["method"] == m]
+        pairs = [(r, t) for r in rs for t in r["tests"].values()]
+        own_all = [x for r in rs for x in r["own"]]
+        summary[m] = {
+            "controllers": len(rs),
+            "own_configurations_passing": float(np.mean([x >= PASS for x in own_all])),
+            "own_all_configurations_passing": float(np.mean([min(r["own"]) >= PASS for r in rs])),
+            "own_survival_share": float(np.mean(own_all)) / TEST_RUNS,
+            "nominal_passing": float(np.mean([r["nominal"] >= PASS for r in rs])),
+            "nominal_survival_share": float(np.mean([r["nominal"] for r in rs])) / TEST_RUNS,
+            "pairs_passing_tests": float(np.mean([t >= PASS for _, t in pairs])),
+            "pairs_passing_nominal": float(np.mean([r["nominal"] >= PASS for r, _ in pairs])),
+            "pairs_passing_tests_when_nominal_passes":
+                float(np.mean([t >= PASS for r, t in pairs if r["nominal"] >= PASS]))
+                if any(r["nominal"] >= PASS for r, _ in pairs) else None,
+            "pairs_passing_tests_when_nominal_fails":
+                float(np.mean([t >= PASS for r, t in pairs if r["nominal"] < PASS]))
+                if any(r["nominal"] < PASS for r, _ in pairs) else None,
+            "spearman_nominal_test": _spearman(np.array([r["nominal"] for r, _ in pairs], float),
+                                               np.array([t for _, t in pairs], float))}
+    return {"rows": rows, "summary": summary, "test_seed": test_seed}
+
+
+def ceiling_markdown(out: dict) -> str:
+    lines = ["| controller set | own training simulator(s): (config, run) >= 8/10, all configs >= 8/10, survival | "
+             "nominal simulator: runs >= 8/10, survival | (reality, run) pairs >= 8/10: tests, nominal sim | "
+             "tests pass when nominal passes / fails | Spearman nominal-tests |",
+             "|---|---|---|---|---|---|"]
+    for m, v in out["summary"].items():
+        f = (lambda x: "-" if x is None else f"{100 * x:.0f} %")
+        sp = "-" if v["spearman_nominal_test"] is None else f"{v['spearman_nominal_test']:.2f}"
+        lines.append(f"| {m} | {f(v['own_configurations_passing'])}, {f(v['own_all_configurations_passing'])}, "
+                     f"{f(v['own_survival_share'])} | {f(v['nominal_passing'])}, {f(v['nominal_survival_share'])} | "
+                     f"{f(v['pairs_passing_tests'])}, {f(v['pairs_passing_nominal'])} | "
+                     f"{f(v['pairs_passing_tests_when_nominal_passes'])} / {f(v['pairs_passing_tests_when_nominal_fails'])} | {sp} |")
+    return "\n".join(lines) + "\n"
+
+
 def _spearman(x, y) -> float | None:
     """Spearman's rho, None where one side is constant (undefined)."""
     from scipy.stats import spearmanr
@@ -373,15 +445,30 @@ def main(argv=None) -> int:
                     help="GP runs per set (default: the size's, 4 reduced, 8 full)")
     ap.add_argument("--generations", type=int, default=None, metavar="G",
                     help="GP generations per run (default: the size's, 15 reduced, 20 full)")
+    ap.add_argument("--robust-poses", choices=("shared", "per-configuration"), default="shared",
+                    help="the robust sets' fitness cases: the same start poses in every configuration (shared, "
+                         "the default) or each configuration its own jittered ones (gprobot evolve --robust-poses)")
     ap.add_argument("--check-overfit", type=Path, default=None, metavar="JSON",
                     help="no runs: test the controllers of a finished run's JSON on 10 fresh start poses in their own "
                          "training simulator and compare with their training cases and tests")
+    ap.add_argument("--ceiling", type=Path, default=None, metavar="JSON",
+                    help="no runs: test the controllers of a finished run's JSON on the same 10 test start poses in "
+                         "their own training simulator(s) and in the nominal simulator (no reality gap); writes "
+                         "OUT/<JSON stem>_ceiling.json and .md")
     ap.add_argument("--cache", type=Path, default=None, metavar="DIR",
                     help="task cache (default: runs/robust_transfer_<size>[_v<N>]_cache)")
     if not any(a.dest == "scheduler" for a in ap._actions):
         ap.add_argument("--scheduler", default=None, metavar="ADDRESS",
                         help="an existing Dask cluster (tcp://HOST:PORT), or 'inline' (no Dask)")
     a = ap.parse_args(argv)
+    if a.ceiling:
+        import json
+        out = ceiling_check(json.loads(a.ceiling.read_text()))
+        md = ceiling_markdown(out)
+        print(md)
+        _common.write_json(a.out / f"{a.ceiling.stem}_ceiling.json", out)
+        (a.out / f"{a.ceiling.stem}_ceiling.md").write_text(md)
+        return 0
     if a.check_overfit:
         import json
         doc = json.loads(a.check_overfit.read_text())
@@ -413,11 +500,15 @@ def main(argv=None) -> int:
     test_seed = a.seed * 1000 + 17
     name = "robust_transfer_quick" if size in ("tiny", "quick") else "robust_transfer"
     cache = a.cache or Path(a.out if size == "tiny" else _common.ROOT / "runs") / \
-        f"{name}_{size}{f'_v{a.validate}' if a.validate else ''}{f'k{a.validate_candidates}' if a.validate_candidates else ''}_cache"
+        f"{name}_{size}{f'_v{a.validate}' if a.validate else ''}{f'k{a.validate_candidates}' if a.validate_candidates else ''}" \
+        f"{'_pc' if a.robust_poses != 'shared' else ''}_cache"
     scheduler = a.scheduler or ("inline" if (a.workers or 2) == 1 else None)
     from gprobot import robust, runner
     t0 = time.perf_counter()
+    st["robust_poses"] = a.robust_poses
     common = {k: st[k] for k in ("population", "generations", "cases", "time_limit_s", "rule")}
+    # only the robust sets' tasks name it, and only when not shared: the other tasks keep their cache keys
+    rposes = {} if a.robust_poses == "shared" else {"robust_poses": a.robust_poses}
     if st["validate"]:                # only then: the tasks of runs without validation keep their cache keys
         common["validate"] = st["validate"]
     if st.get("validate_candidates"):
@@ -433,7 +524,8 @@ def main(argv=None) -> int:
     for s in gp_seeds:
         base = {"task": "evolve", **common, "gp_seed": s, "test_seed": test_seed}
         for m, conf in (("nominal", None), ("robust-grid", grid_conf), ("robust-random", robust.to_json(rand))):
-            etasks.append({**base, "method": m, "sim_spec": "none", "configurations": conf, "test_in": reals})
+            etasks.append({**base, "method": m, "sim_spec": "none", "configurations": conf, "test_in": reals,
+                           **(rposes if conf is not None else {})})
             keys.append((m, None, s))
         for r in reals:
             d = diags[r["key"]]
@@ -442,7 +534,7 @@ def main(argv=None) -> int:
             keys.append(("corrected", r["key"], s))
             etasks.append({**base, "method": "robust-diagnosis", "sim_spec": "none",
                            "configurations": [[{"effect": e.name, **e.magnitudes()} for e in c] for c in draws],
-                           "test_in": [r]})
+                           "test_in": [r], **rposes})
             keys.append(("robust-diagnosis", r["key"], s))
     eres = runner.run_tasks(task, etasks, cache=cache, desc="GP runs", unit="run", scheduler=scheduler,
                             workers=a.workers, weight=lambda t: 1 if t["configurations"] is None else len(t["configurations"]))

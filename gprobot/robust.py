@@ -393,8 +393,8 @@ class RobustFitness:
     def __init__(self, configurations: ConfigurationSet, rule: str = DEFAULT_RULE, world="corridor", cases=3,
                  robot=None, sonar=None, base_effects: Sequence[fx.Effect] | str = (), fitness: str = "sqrt",
                  seed: int = 0, threads: int | None = None, memo: bool = True,
-                 memo_mb_total: float = MEMO_MB_TOTAL):
-        from .config import RobotConfig, SonarConfig
+                 memo_mb_total: float = MEMO_MB_TOTAL, poses: str | None = None):
+        from .config import RobotConfig, RobustConfig, SonarConfig
         from .sim.simulator import Simulator
         from .sim.world import load_world
         if len(configurations) == 0:
@@ -402,13 +402,17 @@ class RobustFitness:
         parse_rule(rule)
         self.rule = rule
         self.configurations = configurations
+        self.poses = RobustConfig(poses=RobustConfig.poses if poses is None else poses).poses
         base = fx.parse_spec(base_effects) if isinstance(base_effects, str) else tuple(base_effects)
         world = load_world(world) if isinstance(world, str) else world
         mb = max(memo_mb_total / len(configurations), MEMO_MB_MIN)
-        self.simulators = [Simulator(world, cases=cases, robot=robot or RobotConfig(), sonar=sonar or SonarConfig(),
+        per_conf = [cases] * len(configurations)
+        if self.poses == "per-configuration":
+            per_conf = configuration_poses(world, cases, len(configurations), seed)
+        self.simulators = [Simulator(world, cases=cs, robot=robot or RobotConfig(), sonar=sonar or SonarConfig(),
                                      effects=merged(base, c), fitness=fitness, seed=seed, threads=threads,
                                      memo=memo, memo_mb=mb)
-                           for c in configurations.configurations]
+                           for c, cs in zip(configurations.configurations, per_conf)]
 
     @property
     def starts(self) -> np.ndarray:
@@ -430,6 +434,30 @@ class RobustFitness:
             "success": succ.all(axis=0),
             "success_share": succ.mean(axis=0),
         })
+
+
+#: key mixed with the run's seed for the per-configuration training start poses
+TRAINING_POSE_KEY = 0x7C0F
+
+
+def configuration_poses(world, cases: int, k: int, seed: int) -> list:
+    """The fitness-case start poses of ``k`` configurations under ``poses="per-configuration"``.
+
+    Configuration 0 runs the environment's first ``cases`` start poses (the plain run's cases);
+    configuration i >= 1 runs ``cases`` jittered copies (the gap recorder's jitter, as the tests use)
+    of the environment's start poses ``(i * cases + j) mod P``, so the set cycles through all P of
+    them.  Drawn from ``seed`` alone: one seed fixes the run, and a resume rebuilds the same poses."""
+    from .gap.recorder import start_poses
+    if not (isinstance(cases, (int, np.integer)) and cases >= 1):
+        raise ValueError("per-configuration start poses need a number of fitness cases, not explicit poses")
+    cases = int(cases)
+    n_env = len(world.start_poses)
+    if cases > n_env:
+        raise ValueError(f"environment {world.name!r} has {n_env} start poses; cannot run {cases} fitness cases")
+    key = int(np.random.SeedSequence([int(seed), TRAINING_POSE_KEY]).generate_state(1)[0])
+    # start_poses(world, n_env + m)[n_env + r] is a jittered copy of start pose r mod n_env
+    jittered = start_poses(world, n_env + k * cases, key)[n_env:] if k > 1 else np.empty((0, 3))
+    return [world.start_poses[:cases].copy()] + [jittered[i * cases:(i + 1) * cases] for i in range(1, k)]
 
 
 # --------------------------------------------------------------------------- champion validation
@@ -479,21 +507,31 @@ def validation_fitness(settings: dict, world, cfg, seed: int, threads: int | Non
 
 
 # --------------------------------------------------------------------------- the evolve command's seam
-def cli_settings(spec: str | None, rule: str | None, seed: int) -> dict:
-    """The run-settings entries of ``--robust SPEC --robust-rule RULE`` ({} without ``--robust``).
+def cli_settings(spec: str | None, rule: str | None, seed: int, poses: str | None = None) -> dict:
+    """The run-settings entries of ``--robust SPEC --robust-rule RULE --robust-poses MODE`` ({} without ``--robust``).
 
     The resolved configurations are stored (full precision), so a resumed run
     rebuilds exactly this set without re-reading a diagnosis file or re-drawing.
+    ``robust_poses`` is stored only when it is not the default (``shared``), so the
+    settings of a run without it are those of a run from before the option.
     """
+    from .config import ROBUST_POSES, RobustConfig
     if spec is None:
         if rule is not None:
             raise UsageError("--robust-rule goes with --robust SPEC")
+        if poses is not None:
+            raise UsageError("--robust-poses goes with --robust SPEC")
         return {}
     rule = rule if rule is not None else DEFAULT_RULE
     parse_rule(rule)
+    if poses is not None and poses not in ROBUST_POSES:
+        raise UsageError(f"--robust-poses takes one of {', '.join(ROBUST_POSES)}, got {poses!r}")
     cs = parse(spec, seed)
-    return {"robust": spec, "robust_rule": rule, "robust_configurations": to_json(cs),
-            "robust_kinds": list(cs.kinds)}
+    out = {"robust": spec, "robust_rule": rule, "robust_configurations": to_json(cs),
+           "robust_kinds": list(cs.kinds)}
+    if poses is not None and poses != RobustConfig.poses:
+        out["robust_poses"] = poses
+    return out
 
 
 def fitness_from_settings(settings: dict, world, cfg, seed: int, threads: int | None,
@@ -503,7 +541,7 @@ def fitness_from_settings(settings: dict, world, cfg, seed: int, threads: int | 
     try:
         return RobustFitness(cs, settings.get("robust_rule", DEFAULT_RULE), world, cases=cfg.fitness_cases,
                              base_effects=settings.get("effects", "none"), fitness=cfg.fitness, seed=seed,
-                             threads=threads, memo=memo)
+                             threads=threads, memo=memo, poses=settings.get("robust_poses"))
     except ValueError as exc:
         raise UsageError(str(exc)) from None
 
@@ -513,5 +551,6 @@ def summary_line(settings: dict) -> str | None:
     if not settings.get("robust"):
         return None
     k = len(settings.get("robust_configurations", ()))
-    return (f"robust    {k} configurations ({settings['robust']}), rule {settings.get('robust_rule', DEFAULT_RULE)}; "
+    poses = "; start poses per configuration" if settings.get("robust_poses") == "per-configuration" else ""
+    return (f"robust    {k} configurations ({settings['robust']}), rule {settings.get('robust_rule', DEFAULT_RULE)}{poses}; "
             "the case lines below are in the simulator without them")
