@@ -8,6 +8,7 @@ against those evolved in the nominal one, both tested in the (pseudo-)reality.
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import Sequence
 
 import numpy as np
@@ -35,6 +36,44 @@ def behaviour_gap_m(b: replay.Behaviour, speed_mps: float) -> float:
     """One number for a behavioural gap (m): survival missed, as distance at the
     nominal speed, plus the mean distance between logged and simulated paths."""
     return float((np.abs(b.sim_survival_s - b.log_survival_s) * speed_mps + b.path_distance_m).mean())
+
+
+#: noise seeds of a stochastic simulator's predicted behaviour (choice: 5, the spread of the
+#: mean over 5 draws is a fifth of one draw's variance at five times the cost of one re-run)
+BEHAVIOUR_SEEDS = 5
+
+
+def stochastic(fx: np.ndarray) -> bool:
+    """Whether ``fx`` draws random numbers in the loop (range noise, cross-talk: the
+    library's stochastic effects on; ``effects.STOCHASTIC_SLOTS``)."""
+    s = fx_mod.STOCHASTIC_SLOTS
+    return bool(np.any(np.asarray(fx)[s] != fx_mod.NOMINAL[s]))
+
+
+def mean_behaviour(ls: replay.LogSet, fx: np.ndarray, js: Sequence[int], seed: int = 0,
+                   fitness: str = "sqrt") -> tuple[replay.Behaviour, list]:
+    """Closed-loop re-runs of logs ``js`` under ``fx``, BEHAVIOUR_SEEDS noise seeds: a
+    stochastic model's prediction of a run is its mean over draws, not one draw.  Returns
+    the behaviour with the simulated survival, fitness and path distance averaged, and
+    the single draws."""
+    bs = [replay.behaviour(ls, fx, js, seed=seed + q, fitness=fitness) for q in range(BEHAVIOUR_SEEDS)]
+    mean = dataclasses.replace(bs[0], sim_survival_s=np.mean([b.sim_survival_s for b in bs], axis=0),
+                               sim_raw=np.mean([b.sim_raw for b in bs], axis=0),
+                               path_distance_m=np.mean([b.path_distance_m for b in bs], axis=0))
+    return mean, bs
+
+
+def predicted_behaviour(ls: replay.LogSet, fx: np.ndarray, js: Sequence[int], seed: int = 0,
+                        fitness: str = "sqrt") -> tuple[replay.Behaviour, list]:
+    """What a simulator predicts for the logged runs ``js``: one closed-loop re-run when
+    ``fx`` is deterministic (bit for bit :func:`replay.behaviour`), the mean over
+    BEHAVIOUR_SEEDS draws (:func:`mean_behaviour`) when it is :func:`stochastic`, since one
+    draw against one logged realisation compares two random runs.  Returns the behaviour
+    and its draws (one when deterministic)."""
+    if stochastic(fx):
+        return mean_behaviour(ls, fx, js, seed, fitness)
+    b = replay.behaviour(ls, fx, js, seed=seed, fitness=fitness)
+    return b, [b]
 
 
 def _beh_summary(b: replay.Behaviour) -> dict:
@@ -85,7 +124,7 @@ def closure(ls: replay.LogSet, held: Sequence[int], effects: Sequence[fx_mod.Eff
         levels["odometry_rms_along_m"] = (_rms(o0r[mask, 0]), _rms(o1r[mask, 0]))
         levels["odometry_rms_heading_rad"] = (_rms(o0r[mask, 2]), _rms(o1r[mask, 2]))
     b0 = replay.behaviour(ls, fx0, held, seed=seed, fitness=fitness)
-    b1 = replay.behaviour(ls, fx1, held, seed=seed, fitness=fitness) if effects else b0
+    b1, draws = predicted_behaviour(ls, fx1, held, seed, fitness) if effects else (b0, [b0])
     s0, s1 = _beh_summary(b0), _beh_summary(b1)
     for k in ("survival_gap_s", "fitness_gap", "path_distance_m"):
         levels[k] = (s0[k], s1[k])
@@ -94,7 +133,7 @@ def closure(ls: replay.LogSet, held: Sequence[int], effects: Sequence[fx_mod.Eff
            "levels": {k: {"before": v[0], "after": v[1],
                           "reduction": None if k == "rank_correlation" else _reduction(*v)}
                       for k, v in levels.items()},
-           "behaviour": {"before": s0, "after": s1}}
+           "behaviour": {"before": s0, "after": s1, "after_draws": len(draws)}}
     return doc, {"beh_before": b0, "beh_after": b1, "sonar_after": S1, "motion_after": r1, "heldout_rows": hrows}
 
 

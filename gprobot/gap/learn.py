@@ -12,7 +12,6 @@ the readings).
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 import tempfile
 import time
@@ -47,8 +46,8 @@ MIN_MOTION_CELL = 100
 PERSIST_RATIO = 3.0           # a source that repeats this many times more often than chance follows the place
 MOTION_Z = 3.0                # a cell's mean residual motion is kept when |mean| > z * its s.e.
 #: closed-loop re-runs of each held-out case under the learned effect (noise seeds seed..seed+K-1):
-#: the behaviour levels compare their mean with the log
-BEHAVIOUR_SEEDS = 5
+#: the behaviour levels compare their mean with the log (closure's, one number for both)
+BEHAVIOUR_SEEDS = closure.BEHAVIOUR_SEEDS
 
 
 @numba.njit(cache=True, parallel=True)
@@ -473,17 +472,8 @@ def prediction_quality(ls: replay.LogSet, held: Sequence[int], fx: np.ndarray, r
     return out
 
 
-def mean_behaviour(ls: replay.LogSet, fx: np.ndarray, js: Sequence[int], seed: int = 0,
-                   fitness: str = "sqrt") -> tuple[replay.Behaviour, list]:
-    """Closed-loop re-runs of logs ``js`` under ``fx``, BEHAVIOUR_SEEDS noise seeds: a
-    stochastic model's prediction of a run is its mean over draws, not one draw.  Returns
-    the behaviour with the simulated survival, fitness and path distance averaged, and
-    the single draws."""
-    bs = [replay.behaviour(ls, fx, js, seed=seed + q, fitness=fitness) for q in range(BEHAVIOUR_SEEDS)]
-    mean = dataclasses.replace(bs[0], sim_survival_s=np.mean([b.sim_survival_s for b in bs], axis=0),
-                               sim_raw=np.mean([b.sim_raw for b in bs], axis=0),
-                               path_distance_m=np.mean([b.path_distance_m for b in bs], axis=0))
-    return mean, bs
+#: a stochastic model's predicted behaviour: the mean over draws, closure's one definition
+mean_behaviour = closure.mean_behaviour
 
 
 def levels(ls: replay.LogSet, held: Sequence[int], effects: Sequence[fx_mod.Effect], rows: np.ndarray,
