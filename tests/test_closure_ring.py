@@ -57,3 +57,54 @@ def test_a_stochastic_correction_predicts_the_mean_over_draws(noisy_logs):
 def test_the_learned_effect_averages_with_closures_definition():
     assert learn.mean_behaviour is closure.mean_behaviour
     assert learn.BEHAVIOUR_SEEDS == closure.BEHAVIOUR_SEEDS
+
+
+@pytest.mark.parametrize("groups,interleave,order_step,period_s",
+                         [(4, 1, 3, 0.4029), (4, 1, 1, 0.4268), (6, 0, 5, 0.9415)])
+def test_the_ring_fires_in_the_foreign_generators_phase(tmp_path, groups, interleave, order_step, period_s):
+    """The library's ring with the schedule read from the logs fires each group in the step
+    the foreign ring does (both fire every sonar at t = 0, then firing n = 1, 2, ... of
+    group n * order_step mod groups at n * period / groups): every logged change of a reading
+    falls in a step where ``replay.timing_index`` (kernel.sense's rule) fires that sonar.  The
+    one exception is the foreign generator's 1 ms substep: a firing less than 1 ms after a
+    period boundary is rounded onto it and read one step early."""
+    from gprobot.foreign import effects as foreign_fx
+    from gprobot.foreign import generate
+    spec = f"ring:period_s={period_s},groups={groups},interleave={interleave},order_step={order_step}"
+    d = tmp_path / "ring"
+    generate(PROGS, spec, 1, d, seed=5, time_limit_s=30.0)
+    ls = replay.load_logs([d])
+    _, timing = replay.at_pose(fx_mod.pack(fx_mod.parse_spec(spec)))
+    idx = np.empty(ls.sonar.shape, dtype=np.int64)
+    dt = ls.robot.control_period_s
+    replay.timing_index(ls.steps, ls.starts, timing, dt, 24, idx)
+    fires = np.ones(ls.sonar.shape, dtype=bool)
+    fires[1:] = idx[1:] != idx[:-1]
+    changed = np.ones(ls.sonar.shape, dtype=bool)
+    changed[1:] = ls.sonar[1:] != ls.sonar[:-1]
+    fires[ls.starts[:-1]] = changed[ls.starts[:-1]] = True
+    # the foreign firings rounded to its 1 ms substep onto an earlier step than their exact time
+    ring = foreign_fx.parse_spec(spec)[0]
+    group, order = ring.sonar_groups(), ring.firing_order()
+    interval_s = period_s / groups
+    early = np.zeros(ls.sonar.shape, dtype=bool)
+    for n in range(1, int(30.0 / interval_s) + 1):
+        ms = int(round(n * interval_s / 0.001))                        # the generator's own rounding
+        k_foreign = -(-ms // 100)                                      # first step that reads it
+        k_exact = int(np.ceil(n * interval_s / dt - 1e-9))
+        if k_foreign != k_exact:
+            for j in range(ls.n_logs):
+                row = ls.starts[j] + k_foreign
+                if row < ls.starts[j + 1]:
+                    early[row, group == order[n % groups]] = True
+    unexplained = changed & ~fires & ~early
+    assert changed.sum() > 0.5 * fires.sum()                   # the readings do change when fired
+    assert unexplained.sum() == 0, np.argwhere(unexplained)[:10]
+    assert (changed & early).sum() < 0.05 * changed.sum()       # the substep's rounding is rare
+    # and a schedule fired out of phase (the order reversed) does not pass
+    wrong = fx_mod.parse_spec(f"ring:period_s={period_s},groups={groups},interleave={interleave},"
+                              f"order_step={groups - order_step}")
+    replay.timing_index(ls.steps, ls.starts, replay.at_pose(fx_mod.pack(wrong))[1], dt, 24, idx)
+    fires[1:] = idx[1:] != idx[:-1]
+    fires[ls.starts[:-1]] = True
+    assert (changed & ~fires & ~early).sum() > 0.1 * changed.sum()
