@@ -389,6 +389,8 @@ def ceiling_check(doc: dict) -> dict:
     summary = {}
     for m in METHODS:
         rs = [r for r in rows if r["method"] == m]
+        if not rs:
+            continue
         pairs = [(r, t) for r in rs for t in r["tests"].values()]
         own_all = [x for r in rs for x in r["own"]]
         summary[m] = {

@@ -1,0 +1,151 @@
+"""Per-configuration start poses of a robust run (RobustConfig.poses, docs/robust.md) and the
+experiment's ceiling check (controllers on the test poses without a reality gap)."""
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gprobot import cli, evolve, robust
+from gprobot.config import RobotConfig, RobustConfig
+from gprobot.errors import UsageError
+from gprobot.sim import effects as fx
+from gprobot.sim.simulator import Simulator
+from gprobot.sim.world import load_world
+from gprobot.tree import Population
+
+PROGRAMS = ["(IFLTE FR FL TL TR)", "(IFLTE FL EDG TR (IFLTE FR EDG TL RHALT))", "TL", "(IFLTE BL FL FL TL)"]
+SHORT = RobotConfig(time_limit_s=20.0)
+GRID = "grid:latency:latency_s=0|0.6;turn_gain:gain=0.7|1.3"
+
+
+def test_configuration_poses_cycle_through_every_start_pose_jittered():
+    world = load_world("corridor")
+    base = world.start_poses
+    ps = robust.configuration_poses(world, 3, 4, seed=11)
+    assert len(ps) == 4 and all(p.shape == (3, 3) for p in ps)
+    assert np.array_equal(ps[0], base[:3])                      # configuration 0: the plain run's cases
+    seen = set()
+    for i in range(1, 4):
+        for j, q in enumerate(ps[i]):
+            b = base[(i * 3 + j) % len(base)]
+            d = q - b
+            assert abs(d[0]) <= 0.2 and abs(d[1]) <= 0.08 and abs(d[2]) <= 0.35     # the recorder's jitter
+            assert np.abs(q[None, :] - base).max(axis=1).min() > 0              # never an environment pose
+            seen.add((i * 3 + j) % len(base))
+    assert seen == set(range(len(base)))                       # 9 jittered poses reach all 5 starts
+    flat = np.concatenate(ps)
+    assert len(np.unique(flat.round(12), axis=0)) == len(flat)  # no two cases share a pose
+    again = robust.configuration_poses(world, 3, 4, seed=11)
+    assert all(np.array_equal(a, b) for a, b in zip(ps, again))
+    other = robust.configuration_poses(world, 3, 4, seed=12)
+    assert not np.array_equal(ps[1], other[1]) and np.array_equal(ps[0], other[0])
+    with pytest.raises(ValueError):
+        robust.configuration_poses(world, 6, 2, seed=1)        # more cases than start poses
+    with pytest.raises(ValueError):
+        robust.configuration_poses(world, base[:2], 2, seed=1)  # explicit poses
+
+
+@pytest.mark.parametrize("rule", ["mean", "q0.25"])
+def test_per_configuration_fitness_equals_each_simulator_on_its_own_poses(rule):
+    cs = robust.parse(GRID, seed=0)
+    rf = robust.RobustFitness(cs, rule, "corridor", cases=2, robot=SHORT, seed=4, threads=1, poses="per-configuration")
+    poses = robust.configuration_poses(load_world("corridor"), 2, len(cs), seed=4)
+    pop = Population.from_sexprs(PROGRAMS)
+    got = rf(pop, 0)
+    per = [Simulator("corridor", cases=p, robot=SHORT, seed=4, threads=1, memo=False, effects=c).evaluate_cases(pop)
+           for c, p in zip(cs.configurations, poses)]
+    assert np.array_equal(got.raw, robust.aggregate(np.stack([p.raw for p in per]), rule))
+    assert np.array_equal(got.extras["success"], np.all([p.success for p in per], axis=0))
+    shared = robust.RobustFitness(cs, rule, "corridor", cases=2, robot=SHORT, seed=4, threads=1)
+    assert all(np.array_equal(s.starts, shared.simulators[0].starts) for s in shared.simulators)
+    assert not np.array_equal(shared(pop, 0).raw, got.raw)     # the poses matter for these programs
+    assert np.array_equal(rf.starts, shared.starts)            # configuration 0 keeps the plain cases
+    with pytest.raises(ValueError):
+        robust.RobustFitness(cs, rule, "corridor", cases=2, poses="everywhere")
+
+
+def test_settings_store_the_poses_only_when_not_the_default():
+    assert RobustConfig().poses == "shared"
+    plain = robust.cli_settings(GRID, None, 3)
+    assert "robust_poses" not in plain                      # a run without the option = a run from before it
+    assert robust.cli_settings(GRID, None, 3, "shared") == plain
+    pc = robust.cli_settings(GRID, None, 3, "per-configuration")
+    assert pc == {**plain, "robust_poses": "per-configuration"}
+    from gprobot.config import GPConfig
+    fit = robust.fitness_from_settings(pc, load_world("corridor"), GPConfig(fitness_cases=2), 3, threads=1)
+    assert fit.poses == "per-configuration" and not np.array_equal(fit.simulators[1].starts, fit.simulators[0].starts)
+    assert "start poses per configuration" in robust.summary_line(pc)
+    with pytest.raises(UsageError):
+        robust.cli_settings(None, None, 3, "per-configuration")
+    with pytest.raises(UsageError):
+        robust.cli_settings(GRID, None, 3, "sometimes")
+
+
+def run_cli(*args):
+    return cli.main([str(a) for a in args])
+
+
+CLI = ("--robust", "grid:latency:latency_s=0|0.5", "--robust-poses", "per-configuration", "--population", "8",
+       "--generations", "2", "--fitness-cases", "1", "--seed", "5", "--no-progress", "--threads", "1")
+
+
+def test_cli_per_configuration_run_resumes_exactly(tmp_path, capsys, monkeypatch):
+    whole = tmp_path / "whole"
+    assert run_cli("evolve", *CLI, "--out", whole) == 0
+    assert "start poses per configuration" in capsys.readouterr().out
+    real_run = evolve.run
+
+    def stopping_run(*a, progress=None, **kw):
+        def stop(g, st):
+            progress(g, st)
+            raise KeyboardInterrupt
+        return real_run(*a, progress=stop, **kw)
+    cut = tmp_path / "cut"
+    monkeypatch.setattr(evolve, "run", stopping_run)
+    assert run_cli("evolve", *CLI, "--out", cut) == 130
+    monkeypatch.setattr(evolve, "run", real_run)
+    assert run_cli("evolve", "--resume", cut, "--no-progress") == 0
+    assert (cut / "stats.jsonl").read_text() == (whole / "stats.jsonl").read_text()
+    shared = tmp_path / "shared"
+    args = list(CLI)
+    args[args.index("per-configuration")] = "shared"
+    assert run_cli("evolve", *args, "--out", shared) == 0
+    assert (shared / "stats.jsonl").read_text() != (whole / "stats.jsonl").read_text()
+    capsys.readouterr()
+    assert run_cli("evolve", "--resume", cut, "--robust-poses", "shared") == 2
+    assert run_cli("evolve", "--robust-poses", "per-configuration", "--out", tmp_path / "x") == 2
+    assert "goes with --robust" in capsys.readouterr().err
+
+
+def test_ceiling_tests_on_the_test_poses_in_the_training_simulators():
+    """The ceiling's counts are the tests' own (same poses, same noise seed) in a reality with the
+    training configuration's effects: checked against test_in directly."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import robust_transfer as rt
+    T, seed = 30.0, 1
+    grid = "grid:latency:latency_s=0|1"
+    prog = "(IFLTE FL EDG TR (IFLTE FR EDG TL RHALT))"
+    diag = {"verdict": "identified", "spec": "latency:latency_s=0.6",
+            "effects": [{"name": "latency", "values": {"latency_s": 0.6}, "uncertainty": {}}], "ambiguous_with": []}
+    reals = [{"key": "g0-single", "generator": "gprobot", "spec": "none", "diagnosis": diag}]
+    cell = {"g0-single": {"per_run_survived": [7]}}
+    doc = {"settings": {"seed": seed, "time_limit_s": T, "gp_seeds": [101], "grid": grid, "diag_n": 2,
+                        "random": "random:2:latency:latency_s=0..1"},
+           "realities": reals, "table": [{"method": m, "cells": cell} for m in rt.METHODS],
+           "best_programs": {f"{m}|{'g0-single' if m in ('corrected', 'robust-diagnosis') else '*'}|101": prog
+                             for m in rt.METHODS}}
+    out = rt.ceiling_check(doc)
+    ts = seed * 1000 + 17
+    direct = lambda spec: sum(rt.test_in(prog, {"generator": "gprobot", "spec": spec}, T, ts))
+    by = {r["method"]: r for r in out["rows"]}
+    assert by["nominal"]["own"] == [direct("none")] and by["nominal"]["nominal"] == direct("none")
+    assert by["robust-grid"]["own"] == [direct("latency:latency_s=0"), direct("latency:latency_s=1")]
+    assert by["corrected"]["own"] == [direct("latency:latency_s=0.6")]
+    assert by["robust-grid"]["own"][0] != by["robust-grid"]["own"][1]   # the configurations differ here
+    assert by["corrected"]["tests"] == {"g0-single": 7}
+    s = out["summary"]["robust-grid"]
+    assert s["own_configurations_passing"] == np.mean([x >= 8 for x in by["robust-grid"]["own"]])
+    assert s["pairs_passing_tests"] == 0.0                    # 7 of 10 is not a pass
+    assert "| robust-grid |" in rt.ceiling_markdown(out)
