@@ -41,6 +41,7 @@ import numpy as np
 from scipy import ndimage, stats
 
 from ..sim import effects as fx_mod
+from ..sim import kernel
 from . import replay
 from .tolerance import DEFAULT as DEFAULT_TOLERANCES
 from .tolerance import Tolerances
@@ -215,6 +216,180 @@ def _convolve(m: np.ndarray, sd: float, h: float) -> np.ndarray:
     return ndimage.gaussian_filter1d(m, sd / h, mode="constant", cval=0.0, radius=half)
 
 
+# --- specular loss of a random, soft shape ---------------------------------------------
+#: the softness grid (deg) of the soft specular form's fit (the foreign generator draws 1-5 deg)
+SOFT_GRID = (1.5, 3.0, 5.0)
+#: critical angles (deg, relative to the hard cut's fit) the soft form's coarse search tries:
+#: a soft loss removes echoes below its critical angle, so the hard cut sits above it
+SOFT_CRIT_OFFSETS = (-9.0, -6.0, -3.0, 0.0)
+#: the rays of the fan over which the soft loss's likelihood samples each cone (every 1.9 deg
+#: of the nominal +-15 deg: the nearest returning ray's range distribution needs more than
+#: the simulator's 5)
+SOFT_FAN_RAYS = 17
+#: the soft form replaces the hard cut when it lowers the training NLL by this many nats per log
+SOFT_MIN_NATS = 5.0
+
+
+@numba.njit(cache=True, parallel=True)
+def echoes_at_poses(world, poses, rays, rp, fx, T, A, B, A2, order):
+    """:func:`kernel.ray_echoes` at every pose (rows of T, A, B, A2: (n, sonars, rays)), and
+    per reading the order of its candidate echoes, nearest first (``order[k, i, z]``: ray j
+    for z < 2 R, or R + j for ray j's bounce; -1 after the last)."""
+    n_rays = rays.shape[1] - 1
+    for k in numba.prange(poses.shape[0]):
+        t = np.empty((rays.shape[0], n_rays))
+        a = np.empty((rays.shape[0], n_rays))
+        b = np.empty((rays.shape[0], n_rays))
+        a2 = np.empty((rays.shape[0], n_rays))
+        kernel.ray_echoes(world, poses[k, 0], poses[k, 1], poses[k, 2], rays, rp, fx, t, a, b, a2)
+        val = np.empty(2 * n_rays)
+        max_t = rp[kernel.RP_MAX_TR]
+        for i in range(rays.shape[0]):
+            nc = 0
+            for c in range(2 * n_rays):
+                v = t[i, c] if c < n_rays else b[i, c - n_rays]
+                if v >= max_t:
+                    continue
+                z = nc
+                while z > 0 and val[z - 1] > v:
+                    val[z] = val[z - 1]
+                    order[k, i, z] = order[k, i, z - 1]
+                    z -= 1
+                val[z] = v
+                order[k, i, z] = c
+                nc += 1
+            for z in range(nc, 2 * n_rays):
+                order[k, i, z] = -1
+            for j in range(n_rays):
+                T[k, i, j] = t[i, j]
+                A[k, i, j] = a[i, j]
+                B[k, i, j] = b[i, j]
+                A2[k, i, j] = a2[i, j]
+
+
+@numba.njit(cache=True, nogil=True)
+def _logistic(a, crit, soft):
+    z = (a - crit) / soft
+    if z > 40.0:
+        return 1.0
+    if z < -40.0:
+        return 0.0
+    return 1.0 / (1.0 + math.exp(-z))
+
+
+@numba.njit(cache=True, nogil=True)
+def _range_class(t, edges):
+    c = 0
+    for e in edges:
+        if t >= e:
+            c += 1
+    return c
+
+
+@numba.njit(cache=True, nogil=True)
+def _add_component(fev, w, val, l, offset, edges, dens, tail, ent, var, r_max, h):
+    """Add weight ``w`` of a prediction ``val`` (transducer range) to (density, entropy, variance)."""
+    c = _range_class(val, edges)
+    r = l - (val + offset)
+    if abs(r) < r_max:
+        b = int((r + r_max) / h)
+        if b >= dens.shape[1]:
+            b = dens.shape[1] - 1
+        fev[0] += w * dens[c, b]
+    else:
+        fev[0] += w * tail[c]
+    fev[1] += w * ent[c]
+    fev[2] += w * var[c]
+
+
+@numba.njit(cache=True, parallel=True)
+def soft_specular_rows(L, T, A, B, A2, order, crit, soft, power, multi, offset, maxr, edges, dens, tail, ent,
+                       var, r_max, h):
+    """Per reading (NLL, expected NLL, its variance, items) of logged readings ``L`` when each
+    ray's echo is lost with probability p^power, p = 1 / (1 + exp(-(incidence - crit) / soft)),
+    drawn anew per ray and ping (``power``: the echo trials per ray of ``T``'s fan), and the
+    sonar reads its nearest returning ray: the exact mixture over the rays (ray k read with
+    probability P(k returns at t_k) x P(no other ray returns nearer)), each component with
+    the floor's density (``dens``/``tail`` as :func:`density_nll`); with ``multi`` a lost echo
+    may come back after one bounce (range B, lost again by its own incidence A2).  A reading
+    at the maximum with a no-echo prediction costs nothing, as in :func:`density_nll`; the
+    expected NLL is the components' mean (a lower bound of the mixture's entropy, exact where
+    they overlap).  ``order`` (:func:`echoes_at_poses`) sorts the candidates, so the sweep
+    stops at the first echo that surely returns."""
+    n, m, R = T.shape
+    out = np.zeros((n, m, 4))
+    max_t = maxr - offset
+    for k in numba.prange(n):
+        rem = np.empty(R)
+        p = np.empty(R)
+        fev = np.zeros(3)
+        for i in range(m):
+            l = L[k, i]
+            for j in range(R):
+                rem[j] = 1.0
+                p[j] = -1.0
+            fev[0] = 0.0
+            fev[1] = 0.0
+            fev[2] = 0.0
+            prod = 1.0                         # P(no candidate so far returned) = prod of rem
+            for z in range(2 * R):
+                c = order[k, i, z]
+                if c < 0:
+                    break
+                j = c if c < R else c - R
+                if p[j] < 0.0:
+                    p[j] = _logistic(A[k, i, j], crit, soft) ** power
+                if c < R:
+                    qv = 1.0 - p[j]
+                    v = T[k, i, j]
+                else:
+                    if not multi:
+                        continue
+                    qv = p[j] * (1.0 - _logistic(A2[k, i, j], crit, soft) ** power)
+                    v = B[k, i, j]
+                if qv <= 0.0:
+                    continue
+                w = qv * prod / rem[j]
+                _add_component(fev, w, v, l, offset, edges, dens, tail, ent, var, r_max, h)
+                left = rem[j] - qv
+                if left <= 1e-15:
+                    prod = 0.0                 # this echo surely returns: nothing farther is read
+                    break
+                prod = prod / rem[j] * left
+                rem[j] = left
+            if l >= maxr - 1e-6:
+                if prod >= 1.0 - 1e-12:
+                    continue                   # both at the maximum: a perfect match, no item
+                fev[0] += prod
+                cnt = 1.0 - prod
+            else:
+                if prod > 0.0:
+                    _add_component(fev, prod, max_t, l, offset, edges, dens, tail, ent, var, r_max, h)
+                cnt = 1.0
+            out[k, i, 0] = -math.log(fev[0])
+            out[k, i, 1] = fev[1]
+            out[k, i, 2] = fev[2]
+            out[k, i, 3] = cnt
+    return out
+
+
+#: the slots the soft specular likelihood models itself (the rest must be nominal)
+_SOFT_OWN = np.array(sorted({fx_mod.SPECULAR_ANGLE, fx_mod.SPECULAR_MODE, fx_mod.SPECULAR_SOFT,
+                             fx_mod.SPECULAR_TRIALS, fx_mod.NOISE_ABS,
+                             fx_mod.NOISE_REL, fx_mod.BLIND_MIN, fx_mod.BEAM_HALF}), dtype=np.int64)
+
+
+def soft_specular_modelled(fx: np.ndarray) -> bool:
+    """Whether ``fx`` is a soft specular loss (``soft_deg`` > 0) that the random-loss
+    likelihood covers: besides it only range noise, the blind zone and the beam width."""
+    f = fx_mod.strip_stochastic(fx)
+    if len(f) != fx_mod.N_PARAMS or f[fx_mod.SPECULAR_ANGLE] >= 0.5 * math.pi or f[fx_mod.SPECULAR_SOFT] <= 0.0:
+        return False
+    rest = np.ones(fx_mod.N_PARAMS, dtype=bool)
+    rest[_SOFT_OWN] = False
+    return bool(np.all(f[rest] == fx_mod.NOMINAL[rest]))
+
+
 def robust_sigma(x: np.ndarray) -> float:
     """The normal-consistent spread 1.4826 MAD of the finite values (0 when there are none)."""
     x = x[np.isfinite(x)]
@@ -299,8 +474,9 @@ class PartData:
         """The same at the fitted values (sensing: with a floor specific to the model)."""
         return self.evaluate(effects)
 
-    def variants(self, name: str, context=(), train=None) -> list:
-        """Fits of effect ``name`` in a form read from the logs rather than the library's."""
+    def variants(self, name: str, context=(), train=None, fitted=None) -> list:
+        """Fits of effect ``name`` in a form read from the logs rather than the library's
+        (``fitted``: the library form's fit)."""
         return []
 
 
@@ -432,14 +608,121 @@ class SensingData(PartData):
 
     def evaluate(self, effects):
         fx = fx_mod.pack(effects)
+        if soft_specular_modelled(fx):
+            return self.evaluate_soft(fx)
         S = self.predict(fx)
         return self.evaluate_prediction(S, fx[fx_mod.NOISE_ABS], fx[fx_mod.NOISE_REL])
 
-    def variants(self, name, context=(), train=None):
+    def echoes(self, fx: np.ndarray) -> tuple:
+        """Per ray of each sonar at the fit rows' logged poses, what a specular loss acts on
+        (:func:`echoes_at_poses`: range, incidence, bounce range and incidence, the candidates'
+        order), for the geometry of ``fx`` (beam, blind zone) over a fan of :data:`SOFT_FAN_RAYS`
+        rays; the last one is kept."""
+        f = fx_mod.strip_stochastic(fx)
+        own = [fx_mod.SPECULAR_ANGLE, fx_mod.SPECULAR_MODE, fx_mod.SPECULAR_SOFT, fx_mod.SPECULAR_TRIALS]
+        rp = self.ls.rp.copy()
+        rp[kernel.RP_N_RAYS] = SOFT_FAN_RAYS
+        f[own] = fx_mod.NOMINAL[own]
+        key = tuple(np.round(f, 9)) + (rp[kernel.RP_N_RAYS],)
+        got = getattr(self, "_echoes", None)
+        if got is None or got[0] != key:
+            rays = kernel.ray_table(self.ls.bearings, rp, f)
+            shape = (len(self.rows), rays.shape[0], rays.shape[1] - 1)
+            arrs = tuple(np.empty(shape, dtype=np.float32) for _ in range(4))
+            order = np.empty(shape[:2] + (2 * shape[2],), dtype=np.int8)
+            echoes_at_poses(self.ls.world.arrays, np.ascontiguousarray(self.ls.poses[self.rows]), rays,
+                            rp, f, *arrs, order)
+            self._echoes = got = (key, arrs + (order,))
+        return got[1]
+
+    def evaluate_soft(self, fx: np.ndarray, soft_rad: float | None = None) -> np.ndarray:
+        """:meth:`evaluate` of a soft specular loss (:func:`soft_specular_modelled`): the
+        likelihood of a loss drawn per echo trial and ping, :func:`soft_specular_rows`
+        (``soft_rad``: another softness, e.g. ~0 for the hard cut over the same fan)."""
+        T, A, B, A2, order = self.echoes(fx)
+        sig = (round(float(fx[fx_mod.NOISE_ABS]), 9), round(float(fx[fx_mod.NOISE_REL]), 9))
+        if sig not in self._tables:
+            if len(self._tables) > 256:
+                self._tables.clear()
+            self._tables[sig] = self.floor.tables(*sig)
+        dens, tail, ent, var = self._tables[sig]
+        rob = self.ls.robot
+        # the slot holds the trials per ray of the simulator's fan; per ray of this fan:
+        power = max(float(fx[fx_mod.SPECULAR_TRIALS]), 1.0) * self.ls.rp[kernel.RP_N_RAYS] / T.shape[2]
+        soft = float(fx[fx_mod.SPECULAR_SOFT]) if soft_rad is None else soft_rad
+        out = soft_specular_rows(self.L, T, A, B, A2, order, float(fx[fx_mod.SPECULAR_ANGLE]), soft,
+                                 1.0 if abs(power - 1.0) < 1e-9 else power, fx[fx_mod.SPECULAR_MODE] >= 0.5,
+                                 rob.sonar_offset_m, rob.sonar_limit_m,
+                                 np.array(FloorDensity.RANGE_EDGES[1:-1]), dens, tail, ent, var,
+                                 FloorDensity.R_MAX, FloorDensity.H)
+        per_row = out.sum(axis=1)
+        return np.stack([np.bincount(self.log_of, per_row[:, q], minlength=self.n_logs) for q in range(4)])
+
+    def _soft_specular_variant(self, context, train, fitted) -> list:
+        """The specular loss in the soft form (``soft_deg`` > 0), fitted by the likelihood of
+        a loss drawn per echo trial and ping (:meth:`evaluate_soft`, one trial per ray of a
+        :data:`SOFT_FAN_RAYS`-ray fan): critical angle and softness on a grid below the hard
+        cut's fit (``fitted``: :data:`SOFT_CRIT_OFFSETS` x :data:`SOFT_GRID`, then a finer
+        5 x 5 around the best, parabolic interpolation), its multipath as fitted; the
+        uncertainty a bootstrap over runs, as :func:`fit_candidate`'s.  Kept only where it
+        fits the training runs better than the hard cut over the same fan by
+        :data:`SOFT_MIN_NATS` per log (so a finer fan alone is not a soft loss)."""
+        if fitted is None or "specular" not in fitted.values or len(fitted.names) != 1 or not \
+                soft_specular_modelled(fx_mod.pack(tuple(context) + (fx_mod.SpecularReflection(soft_deg=1.0),))):
+            return []
+        v0 = fitted.values["specular"]
+        c0, mp = float(v0["critical_deg"]), int(v0["multipath"])
+        if c0 >= 80.0:
+            return []
+        train = list(range(self.n_logs)) if train is None else list(train)
+        trials = round(SOFT_FAN_RAYS / float(self.ls.rp[kernel.RP_N_RAYS]), 6)
+
+        def eff(c, s):
+            return fx_mod.SpecularReflection(critical_deg=float(c), multipath=mp, soft_deg=float(s), trials=trials)
+
+        def grid(crits, softs):
+            pts = [(c, s) for c in crits for s in softs]
+            return pts, np.array([self.evaluate(tuple(context) + (eff(c, s),))[0] for c, s in pts])
+        try:
+            crits = [c for c in c0 + np.array(SOFT_CRIT_OFFSETS) if 5.0 <= c <= 80.0]
+            pts, per_log = grid(crits, SOFT_GRID)
+            cb, sb = pts[int(np.argmin(per_log[:, train].sum(axis=1)))]
+            crits = np.linspace(max(cb - 3.0, 5.0), min(cb + 3.0, 80.0), 5)
+            k = SOFT_GRID.index(sb)
+            softs = np.linspace(SOFT_GRID[max(k - 1, 0)], SOFT_GRID[min(k + 1, len(SOFT_GRID) - 1)], 5)
+            pts, per_log = grid(crits, softs)
+            cand = Candidate("specular", self.part, ("critical_deg", "soft_deg"), (tuple(crits), tuple(softs)))
+            est = _interp_min(pts, per_log[:, train].sum(axis=1), cand, (5, 5))
+            rng = np.random.default_rng(0)
+            boots = np.array([_interp_min(pts, per_log[:, rng.choice(train, size=len(train))].sum(axis=1), cand,
+                                          (5, 5)) for _ in range(BOOTSTRAP)]) if len(train) >= 2 else np.zeros((0, 2))
+            steps = (crits[1] - crits[0], softs[1] - softs[0])
+            unc = [math.sqrt((float(boots[:, q].std()) if len(boots) else 0.0) ** 2 + (steps[q] / 2.0) ** 2)
+                   for q in range(2)]
+            e = eff(round(float(est[0]), 6), round(float(max(est[1], 0.05)), 6))
+            ev = self.evaluate(tuple(context) + (e,))
+            hard = self.evaluate_soft(fx_mod.pack(tuple(context) + (e,)), soft_rad=1e-6)
+        finally:
+            self._echoes = None              # (its arrays are large)
+        gain = float(hard[0, train].sum() - ev[0, train].sum())
+        if gain < SOFT_MIN_NATS * len(train):
+            return []
+        values = {"critical_deg": e.critical_deg, "multipath": mp, "soft_deg": e.soft_deg, "trials": trials}
+        uncertainty = {"critical_deg": round(unc[0], 6), "multipath": 0.0, "soft_deg": round(unc[1], 6), "trials": 0.0}
+        fit = Fit(("specular",), self.part, (e,), {"specular": values}, {"specular": uncertainty}, ev, train, [])
+        fit.form = {"shape": "soft", "loss_probability": "1 / (1 + exp(-(incidence - critical_deg) / soft_deg)) "
+                    "per echo trial and ping", "echo_trials_per_cone": SOFT_FAN_RAYS,
+                    "width_10_90_deg": round(2 * math.log(9) * e.soft_deg, 3),
+                    "train_nll_gain_over_hard_cut_nats": round(gain, 3)}
+        return [fit]
+
+    def variants(self, name, context=(), train=None, fitted=None):
         """Ring timing with the firing schedule the logs show (which sonars fire together,
         in what order): every reading is the simulated one at the step where the logged
         reading last changed, taken at the pose of its group's firing (groups fire one
         every ``group_interval_s``; the phase is fitted on ``train``)."""
+        if name == "specular":
+            return self._soft_specular_variant(context, train, fitted)
         if name != "ring":
             return []
         f = fx_mod.pack(tuple(context))
@@ -545,8 +828,8 @@ class SensingData(PartData):
     def recheck(self, effects):
         """Pose noise near a model's own discontinuities (a critical angle, a blind range)
         flips readings too: rebuild the floor with the model before judging its misfit."""
-        if self.pert is None:
-            return self.evaluate(effects)
+        if self.pert is None or soft_specular_modelled(fx_mod.pack(effects)):
+            return self.evaluate(effects)     # (a soft loss has no sharp edge for pose noise to flip)
         fx = fx_mod.pack(effects)
         f = fx_mod.strip_stochastic(fx)
         S = self.predict(fx)
@@ -735,7 +1018,7 @@ def fit_candidate(data: PartData, cand: Candidate, train: Sequence[int], held: S
         values = {p: float(getattr(eff, p)) for p in cand.params}
     ev = data.recheck(tuple(context) + (eff,))
     out = Fit((cand.name,), data.part, (eff,), {cand.name: values}, {cand.name: unc}, ev, train, held)
-    for var in data.variants(cand.name, context, train):
+    for var in data.variants(cand.name, context, train, fitted=out):
         # a form of the effect read from the logs (e.g. the ring's own firing schedule)
         if var.nll(train) < out.nll(train):
             var.train, var.held = train, held

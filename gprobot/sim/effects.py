@@ -45,7 +45,7 @@ from .slots import (  # the layout each effect declares its slots in
     SPECULAR_ANGLE, SPECULAR_MODE, NOISE_ABS, NOISE_REL, RING_PERIOD, BLIND_MIN, CROSSTALK_P, LATENCY,
     TURN_GAIN, SPEED_SCALE, SPEED_DECAY, ROT_ACCEL, TRANS_ACCEL, ODO_DIST, ODO_HEAD, BEAM_HALF, SONAR_LAG,
     DEAD_SONAR, SIDE_LOBE_DEG, SIDE_LOBE_P, ABSORB_P, ABSORB_PARITY, RING_GROUPS, RING_INTERLEAVE, RING_ORDER,
-    SPECULAR_SOFT)
+    SPECULAR_SOFT, SPECULAR_TRIALS)
 
 DEG = math.pi / 180.0
 
@@ -227,17 +227,22 @@ class SpecularReflection(Effect):
 
     Its form, the loss's shape, is read from the logs: ``soft_deg`` = 0 is a hard cut at
     the critical angle; > 0 a logistic ramp of that scale (deg) around it: each ray has
-    its own critical angle, critical_deg + soft_deg x logit(u), u keyed by the ray
+    its own critical angle, critical_deg + soft_deg x logit(u^(1/trials)), u keyed by the ray
     (``pieces.specular_threshold``), so the share of echoes lost at incidence a is
-    1 / (1 + exp(-(a - critical_deg) / soft_deg)), deterministic from step to step."""
+    p = 1 / (1 + exp(-(a - critical_deg) / soft_deg)) per echo trial, p^trials per ray of
+    the fan (``trials``: the independent trials one ray stands for, a beam sampled finer
+    than the fan), deterministic from step to step.  ``gap.fit`` fits the soft form by the
+    likelihood of a loss drawn per echo trial and ping over a finer fan (``fit.SOFT_FAN_RAYS``
+    rays, one trial each; the spec then says ``trials`` = its rays / the fan's)."""
 
     name: ClassVar[str] = "specular"
     part: ClassVar[str] = "sensing"
     in_library: ClassVar[bool] = True
     ranges: ClassVar[dict] = {"critical_deg": (5.0, 80.0, "deg"), "multipath": (0, 1, ""),
-                              "soft_deg": (0.0, 15.0, "deg")}
-    slots: ClassVar[dict] = {"critical_deg": SPECULAR_ANGLE, "multipath": SPECULAR_MODE, "soft_deg": SPECULAR_SOFT}
-    off: ClassVar[dict] = {"critical_deg": 10.0}          # any angle >= pi/2 (rad) is off
+                              "soft_deg": (0.0, 15.0, "deg"), "trials": (1.0, 20.0, "")}
+    slots: ClassVar[dict] = {"critical_deg": SPECULAR_ANGLE, "multipath": SPECULAR_MODE, "soft_deg": SPECULAR_SOFT,
+                             "trials": SPECULAR_TRIALS}
+    off: ClassVar[dict] = {"critical_deg": 10.0, "trials": 1.0}   # any angle >= pi/2 (rad) is off
     stochastic: ClassVar[bool] = False
     memory: ClassVar[tuple] = ()
     odometry_only: ClassVar[bool] = False
@@ -245,11 +250,12 @@ class SpecularReflection(Effect):
     grid: ClassVar[dict] = {"critical_deg": _lin(5, 80, 16), "multipath": (0, 1)}
     discrete: ClassVar[tuple] = ("multipath",)
     blind: ClassVar[dict] = {"critical_deg": [(10.0, 50.0)], "multipath": [(0, 1)]}
-    form_params: ClassVar[tuple] = ("soft_deg",)
+    form_params: ClassVar[tuple] = ("soft_deg", "trials")
     piece: ClassVar[str] = "specular_ray"
     critical_deg: float = 22.5
     multipath: int = 0
     soft_deg: float = 0.0
+    trials: float = 1.0
 
 
 @register

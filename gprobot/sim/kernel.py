@@ -30,7 +30,7 @@ from ..outcome import REASON_BUMP, REASON_SONAR, REASON_TIME  # noqa: F401 (kern
 from ..outcome import SIM_REASONS as REASONS  # noqa: F401 (kernel.REASONS[code] names a code)
 from . import effects as fx_
 from . import learned, pieces
-from .raycast import cast_ray, nearest_wall_m
+from .raycast import cast_ray, incidence_rad, nearest_wall_m
 
 # --- robot parameter vector (built by simulator.robot_params) -------------
 RP_RADIUS, RP_SPEED, RP_TURN_RATE, RP_DT, RP_T_LIMIT, RP_ABORT, RP_MAX_TR, RP_OFFSET, \
@@ -54,6 +54,43 @@ def ray_effects(world, px, py, dx, dy, t, seg, max_t, fx, seed=0, case_key=0, st
                                                                       step, key):
         return max_t
     return pieces.specular_ray(world, px, py, dx, dy, t, seg, max_t, fx, key)
+
+
+@numba.njit(cache=True, nogil=True)
+def ray_echoes(world, x, y, th, rays, rp, fx, t_out, inc_out, b_out, inc2_out):
+    """Per ray of each sonar at pose (x, y, th), what a specular loss acts on (the
+    likelihood of a random loss, ``gap.fit``'s soft specular form): the first hit's
+    transducer range ``t_out[i, j]`` after the blind zone (``max_t``: none), its incidence
+    ``inc_out`` (rad), and the range ``b_out`` (``max_t``: none) and incidence ``inc2_out``
+    of its multipath bounce (``pieces.mirror_bounce``, as :func:`sense` casts them)."""
+    radius = rp[RP_RADIUS]
+    max_tr = rp[RP_MAX_TR]
+    n_rays = rays.shape[1] - 1
+    c = math.cos(th)
+    s = math.sin(th)
+    for i in range(rays.shape[0]):
+        ax = rays[i, n_rays, 0]
+        ay = rays[i, n_rays, 1]
+        px = x + radius * (c * ax - s * ay)
+        py = y + radius * (s * ax + c * ay)
+        for j in range(n_rays):
+            lx = rays[i, j, 0]
+            ly = rays[i, j, 1]
+            dx = c * lx - s * ly
+            dy = s * lx + c * ly
+            t, seg = cast_ray(world, px, py, dx, dy, max_tr)
+            t_out[i, j] = max_tr
+            inc_out[i, j] = 0.0
+            b_out[i, j] = max_tr
+            inc2_out[i, j] = 0.0
+            if seg < 0 or pieces.blind_ray(t, fx):
+                continue
+            t_out[i, j] = t
+            inc_out[i, j] = incidence_rad(world, seg, dx, dy)
+            t2, seg2, rx, ry = pieces.mirror_bounce(world, px, py, dx, dy, t, seg, max_tr)
+            if seg2 >= 0:
+                b_out[i, j] = t + t2
+                inc2_out[i, j] = incidence_rad(world, seg2, rx, ry)
 
 
 @numba.njit(cache=True, nogil=True)

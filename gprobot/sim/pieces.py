@@ -27,6 +27,7 @@ from .raycast import cast_ray, incidence_rad
 _SPEC_ANGLE = fx_.SPECULAR_ANGLE
 _SPEC_MODE = fx_.SPECULAR_MODE
 _SPEC_SOFT = fx_.SPECULAR_SOFT
+_SPEC_TRIALS = fx_.SPECULAR_TRIALS
 _NOISE_ABS = fx_.NOISE_ABS
 _NOISE_REL = fx_.NOISE_REL
 _RING = fx_.RING_PERIOD
@@ -90,13 +91,16 @@ def blind_ray(t, fx):
 @numba.njit(cache=True, nogil=True)
 def specular_threshold(fx, key):
     """The critical angle (rad) of ray ``key`` (64 x sonar + ray): the slot's, or with a soft
-    loss (``soft_deg`` > 0) the slot's plus soft x logit(u), u keyed by the ray alone, so the
-    share of rays that lose an echo at incidence a is the logistic 1 / (1 + exp(-(a - crit) / soft))
-    and each ray keeps its threshold from step to step (the replays and the memo see the same)."""
+    loss (``soft_deg`` > 0) the slot's plus soft x logit(u^(1/trials)), u keyed by the ray alone,
+    so the share of rays that lose an echo at incidence a is p^trials, p the logistic
+    1 / (1 + exp(-(a - crit) / soft)) (lost only when all its ``trials`` independent echo trials
+    are), and each ray keeps its threshold from step to step (the replays and the memo see the same)."""
     crit = fx[_SPEC_ANGLE]
     soft = fx[_SPEC_SOFT]
     if soft > 0.0 and crit < 0.5 * math.pi:
         u = hash_uniform(0, key, 0, 0, 17)
+        if fx[_SPEC_TRIALS] > 1.0:
+            u = u ** (1.0 / fx[_SPEC_TRIALS])
         crit += soft * math.log(u / (1.0 - u))
     return crit
 
@@ -112,7 +116,17 @@ def specular_ray(world, px, py, dx, dy, t, seg, max_t, fx, key=0):
         return t
     if fx[_SPEC_MODE] < 0.5:
         return max_t                   # specular: the echo leaves and never returns
-    # one mirror bounce (multipath): reflect about the wall and follow the ray once more
+    t2, seg2, rx, ry = mirror_bounce(world, px, py, dx, dy, t, seg, max_t)
+    if seg2 < 0 or incidence_rad(world, seg2, rx, ry) > crit:
+        return max_t
+    return t + t2
+
+
+@numba.njit(cache=True, nogil=True)
+def mirror_bounce(world, px, py, dx, dy, t, seg, max_t):
+    """Multipath's one mirror bounce of a ray that hit wall ``seg`` at range ``t``: reflect it
+    about the wall and follow it once more; (range of the second leg, its wall (-1: none),
+    the reflected direction)."""
     ex = world.segments[seg, 2] - world.segments[seg, 0]
     ey = world.segments[seg, 3] - world.segments[seg, 1]
     n = math.hypot(ex, ey)
@@ -122,9 +136,7 @@ def specular_ray(world, px, py, dx, dy, t, seg, max_t, fx, key=0):
     rx = dx - 2.0 * dn * nx
     ry = dy - 2.0 * dn * ny
     t2, seg2 = cast_ray(world, px + t * dx + 1e-9 * rx, py + t * dy + 1e-9 * ry, rx, ry, max_t - t)
-    if seg2 < 0 or incidence_rad(world, seg2, rx, ry) > crit:
-        return max_t
-    return t + t2
+    return t2, seg2, rx, ry
 
 
 @numba.njit(cache=True, nogil=True)

@@ -30,3 +30,4 @@ RING_GROUPS = 22      # ring timing: groups of sonars fired in turn (a divisor o
 RING_INTERLEAVE = 23  # 1: sonar i in group i mod groups; 0: contiguous blocks of 24 / groups
 RING_ORDER = 24       # the n-th group firing of a ring is group n * order_step mod groups
 SPECULAR_SOFT = 25    # width (rad) of the logistic ramp of the specular loss around the critical angle; 0 = a hard cut
+SPECULAR_TRIALS = 26  # soft specular loss: independent echo trials one ray of the fan stands for (1 = itself)
