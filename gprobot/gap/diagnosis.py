@@ -328,7 +328,7 @@ def diagnose(paths: Sequence[str | Path], env: str | None = None, fitness: str =
     v = ls.robot.speed_mps
     g0 = closure.behaviour_gap_m(extra["beh_before"], v)
     for e, entry in zip(effects, named):
-        b = replay.behaviour(ls, fx_mod.pack((e,)), held, seed=seed, fitness=fitness)
+        b, _ = closure.predicted_behaviour(ls, fx_mod.pack((e,)), held, seed, fitness)
         ge = closure.behaviour_gap_m(b, v)
         entry["behaviour_gap_explained_heldout"] = None if g0 <= 1e-12 else float(1.0 - ge / g0)
         entry["behaviour_gap_heldout_m"] = {"nominal": g0, "with_effect": ge}
