@@ -56,7 +56,12 @@ PROGS = ["(IFLTE FR FL TL TR)",
          "(IFLTE FM MSD (IFLTE FR FL TL TR) (IFLTE BR EDG TR (IFLTE FR EDG TL RHALT)))",
          "(IFLTE FL EDG TR (IFLTE FR EDG TL RHALT))",
          "(IFLTE BL FL FL TL)"]
-METHODS = ("nominal", "corrected", "robust-grid", "robust-random", "robust-diagnosis")
+BASE_METHODS = ("nominal", "corrected", "robust-grid", "robust-random", "robust-diagnosis")
+#: ``--pose-control``: the nominal simulator 4 times, each copy on its own start poses (per-configuration
+#: poses, rule q0.25): the robust sets' pose diversity without their configurations' variety
+POSE_CONTROL = "nominal-poses"
+POSE_CONTROL_N = 4
+METHODS = BASE_METHODS        # main() adds POSE_CONTROL with --pose-control
 ROBUST = ("robust-grid", "robust-random", "robust-diagnosis")
 #: the margin rule checked beside the plain champion (docs/robust.md): switch from the best so far
 #: only for a validation gain above this (raw fitness); fixed from seeds 101-108 before 109-116 ran
@@ -305,7 +310,7 @@ def training_configurations(doc: dict, method: str, reality: str | None) -> list
     from gprobot.sim import effects as fx
     st = doc["settings"]
     r = next((x for x in doc["realities"] if x["key"] == reality), None)
-    if method == "nominal":
+    if method in ("nominal", POSE_CONTROL):
         return [()]
     if method == "corrected":
         return [fx.parse_spec(r["diagnosis"]["spec"])]
@@ -387,7 +392,7 @@ def ceiling_check(doc: dict) -> dict:
                  for r in doc["realities"] if rk == "*" or r["key"] == rk}
         rows.append({"run": key, "method": m, "own": own, "nominal": nominal, "tests": tests})
     summary = {}
-    for m in METHODS:
+    for m in [row["method"] for row in doc["table"]]:
         rs = [r for r in rows if r["method"] == m]
         if not rs:
             continue
@@ -450,6 +455,9 @@ def main(argv=None) -> int:
     ap.add_argument("--robust-poses", choices=("shared", "per-configuration"), default="shared",
                     help="the robust sets' fitness cases: the same start poses in every configuration (shared, "
                          "the default) or each configuration its own jittered ones (gprobot evolve --robust-poses)")
+    ap.add_argument("--pose-control", action="store_true",
+                    help=f"add the set {POSE_CONTROL!r}: the nominal simulator {POSE_CONTROL_N} times, each on its own "
+                         "start poses (per-configuration), to tell pose diversity from configuration variety")
     ap.add_argument("--check-overfit", type=Path, default=None, metavar="JSON",
                     help="no runs: test the controllers of a finished run's JSON on 10 fresh start poses in their own "
                          "training simulator and compare with their training cases and tests")
@@ -463,6 +471,8 @@ def main(argv=None) -> int:
         ap.add_argument("--scheduler", default=None, metavar="ADDRESS",
                         help="an existing Dask cluster (tcp://HOST:PORT), or 'inline' (no Dask)")
     a = ap.parse_args(argv)
+    global METHODS
+    METHODS = BASE_METHODS + ((POSE_CONTROL,) if a.pose_control else ())
     if a.ceiling:
         import json
         out = ceiling_check(json.loads(a.ceiling.read_text()))
@@ -529,6 +539,10 @@ def main(argv=None) -> int:
             etasks.append({**base, "method": m, "sim_spec": "none", "configurations": conf, "test_in": reals,
                            **(rposes if conf is not None else {})})
             keys.append((m, None, s))
+        if a.pose_control:
+            etasks.append({**base, "method": POSE_CONTROL, "sim_spec": "none", "configurations": [[]] * POSE_CONTROL_N,
+                           "test_in": reals, "robust_poses": "per-configuration"})
+            keys.append((POSE_CONTROL, None, s))
         for r in reals:
             d = diags[r["key"]]
             draws = robust.diagnosis_draws(d, st["diag_n"], a.seed, spec=f"diagnosis of {r['key']}")

@@ -149,3 +149,36 @@ def test_ceiling_tests_on_the_test_poses_in_the_training_simulators():
     assert s["own_configurations_passing"] == np.mean([x >= 8 for x in by["robust-grid"]["own"]])
     assert s["pairs_passing_tests"] == 0.0                    # 7 of 10 is not a pass
     assert "| robust-grid |" in rt.ceiling_markdown(out)
+
+
+def test_experiment_with_per_configuration_poses_and_the_pose_control(tmp_path, monkeypatch):
+    """The pipeline at tiny size with --robust-poses per-configuration and --pose-control (a canned
+    diagnosis stands in for the real one, as in test_robust.py)."""
+    import numba
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import robust_transfer as rt
+    monkeypatch.setenv("NUMBA_NUM_THREADS", str(numba.config.NUMBA_NUM_THREADS))
+    canned = {"verdict": "identified", "spec": "latency:latency_s=0.3",
+              "effects": [{"name": "latency", "values": {"latency_s": 0.3}, "uncertainty": {"latency_s": 0.05}}],
+              "ambiguous_with": [], "seconds": 0.0}
+    monkeypatch.setattr(rt, "diagnose_task", lambda t: dict(canned))
+    seen = []
+    real_task = rt.evolve_task
+    monkeypatch.setattr(rt, "evolve_task", lambda t: (seen.append(t), real_task(t))[1])
+    assert rt.main(["--tiny", "--out", str(tmp_path), "--workers", "1", "--robust-poses", "per-configuration",
+                    "--pose-control"]) == 0
+    doc = json.loads((tmp_path / "robust_transfer_quick.json").read_text())
+    assert [r["method"] for r in doc["table"]] == list(rt.BASE_METHODS) + [rt.POSE_CONTROL]
+    assert doc["settings"]["robust_poses"] == "per-configuration"
+    by = {t["method"]: t for t in seen}
+    # only the robust sets and the control run per-configuration poses; nominal and corrected keep their tasks
+    assert all(by[m].get("robust_poses") == "per-configuration" for m in rt.ROBUST + (rt.POSE_CONTROL,))
+    assert "robust_poses" not in by["nominal"] and "robust_poses" not in by["corrected"]
+    assert by[rt.POSE_CONTROL]["configurations"] == [[]] * rt.POSE_CONTROL_N
+    assert rt.POSE_CONTROL in doc["across_realities"]
+    assert "| nominal-poses |" in (tmp_path / "robust_transfer_quick_table.md").read_text()
+    # the same tasks from the cache, without the control
+    assert rt.main(["--tiny", "--out", str(tmp_path), "--workers", "1", "--robust-poses", "per-configuration"]) == 0
+    assert [r["method"] for r in json.loads((tmp_path / "robust_transfer_quick.json").read_text())["table"]] == \
+        list(rt.BASE_METHODS)
+    assert rt.METHODS == rt.BASE_METHODS                      # the control is not left on for the next run
