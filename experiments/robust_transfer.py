@@ -433,6 +433,37 @@ def ceiling_markdown(out: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def compare_runs(a: dict, b: dict) -> dict:
+    """Two finished runs of the same GP seeds and realities (e.g. shared against per-configuration start
+    poses), set by set: test runs survived, (reality, run) pairs >= 8/10, and a paired sign-flip test on
+    the per-run differences in survived tests (the GP run the unit: a run of a set evolved once for all
+    realities counts its tests in all of them)."""
+    ta, tb = {r["method"]: r for r in a["table"]}, {r["method"]: r for r in b["table"]}
+    n = min(a["settings"]["seeds"], b["settings"]["seeds"])
+    out = {}
+    for m in [x for x in ta if x in tb]:
+        keys = list(ta[m]["cells"])
+        A = np.array([ta[m]["cells"][k]["per_run_survived"][:n] for k in keys])
+        B = np.array([tb[m]["cells"][k]["per_run_survived"][:n] for k in keys])
+        per_reality = m in ("corrected", "robust-diagnosis")        # one GP run per (reality, seed)
+        d = (B - A).ravel() if per_reality else (B - A).sum(axis=0)
+        out[m] = {"seeds": n, "a_survived": int(A.sum()), "b_survived": int(B.sum()), "tests": int(A.size * TEST_RUNS),
+                  "a_pairs_with_8_of_10": float((A >= PASS).mean()), "b_pairs_with_8_of_10": float((B >= PASS).mean()),
+                  "runs": int(d.size), "runs_better": int((d > 0).sum()), "runs_worse": int((d < 0).sum()),
+                  "paired_permutation_p_per_run": _common.paired_p([int(x) for x in d]) if np.any(d) else 1.0}
+    return out
+
+
+def compare_markdown(out: dict, a: str, b: str) -> str:
+    lines = [f"| controller set | {a}: survived, pairs >= 8/10 | {b}: survived, pairs >= 8/10 | runs better / worse | "
+             "paired permutation p (per run) |", "|---|---|---|---|---|"]
+    for m, v in out.items():
+        lines.append(f"| {m} | {v['a_survived']}/{v['tests']}, {100 * v['a_pairs_with_8_of_10']:.0f} % | "
+                     f"{v['b_survived']}/{v['tests']}, {100 * v['b_pairs_with_8_of_10']:.0f} % | "
+                     f"{v['runs_better']} / {v['runs_worse']} | {v['paired_permutation_p_per_run']:.3g} |")
+    return "\n".join(lines) + "\n"
+
+
 def _spearman(x, y) -> float | None:
     """Spearman's rho, None where one side is constant (undefined)."""
     from scipy.stats import spearmanr
@@ -455,6 +486,9 @@ def main(argv=None) -> int:
     ap.add_argument("--robust-poses", choices=("shared", "per-configuration"), default="shared",
                     help="the robust sets' fitness cases: the same start poses in every configuration (shared, "
                          "the default) or each configuration its own jittered ones (gprobot evolve --robust-poses)")
+    ap.add_argument("--compare", type=Path, nargs=2, default=None, metavar=("A.json", "B.json"),
+                    help="no runs: compare two finished runs of the same seeds set by set (B against A, paired per "
+                         "GP run); writes OUT/<B stem>_vs_<A stem>.json and .md")
     ap.add_argument("--pose-control", action="store_true",
                     help=f"add the set {POSE_CONTROL!r}: the nominal simulator {POSE_CONTROL_N} times, each on its own "
                          "start poses (per-configuration), to tell pose diversity from configuration variety")
@@ -473,6 +507,16 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     global METHODS
     METHODS = BASE_METHODS + ((POSE_CONTROL,) if a.pose_control else ())
+    if a.compare:
+        import json
+        A, B = (json.loads(x.read_text()) for x in a.compare)
+        out = compare_runs(A, B)
+        md = compare_markdown(out, a.compare[0].stem, a.compare[1].stem)
+        print(md)
+        stem = f"{a.compare[1].stem}_vs_{a.compare[0].stem}"
+        _common.write_json(a.out / f"{stem}.json", out)
+        (a.out / f"{stem}.md").write_text(md)
+        return 0
     if a.ceiling:
         import json
         out = ceiling_check(json.loads(a.ceiling.read_text()))

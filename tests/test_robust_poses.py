@@ -182,3 +182,23 @@ def test_experiment_with_per_configuration_poses_and_the_pose_control(tmp_path, 
     assert [r["method"] for r in json.loads((tmp_path / "robust_transfer_quick.json").read_text())["table"]] == \
         list(rt.BASE_METHODS)
     assert rt.METHODS == rt.BASE_METHODS                      # the control is not left on for the next run
+
+
+def test_compare_runs_pairs_the_same_gp_runs():
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import robust_transfer as rt
+    def doc(grid, diag):
+        return {"settings": {"seeds": 2}, "table": [
+            {"method": "robust-grid", "cells": {"r1": {"per_run_survived": grid[0]}, "r2": {"per_run_survived": grid[1]}}},
+            {"method": "robust-diagnosis", "cells": {"r1": {"per_run_survived": diag[0]}, "r2": {"per_run_survived": diag[1]}}}]}
+    a = doc([[2, 9], [3, 8]], [[5, 5], [5, 5]])
+    b = doc([[9, 9], [8, 7]], [[9, 5], [5, 5]])
+    out = rt.compare_runs(a, b)
+    g = out["robust-grid"]     # one run per seed, tested in both realities: seed 0 +12, seed 1 -1
+    assert (g["a_survived"], g["b_survived"], g["tests"], g["runs"]) == (22, 33, 40, 2)
+    assert (g["runs_better"], g["runs_worse"]) == (1, 1)
+    assert g["a_pairs_with_8_of_10"] == 0.5 and g["b_pairs_with_8_of_10"] == 0.75
+    d = out["robust-diagnosis"]   # one run per (reality, seed): 4 runs, one better
+    assert (d["runs"], d["runs_better"], d["runs_worse"]) == (4, 1, 0)
+    assert 0 < d["paired_permutation_p_per_run"] <= 1
+    assert "| robust-grid | 22/40, 50 % | 33/40, 75 % | 1 / 1 |" in rt.compare_markdown(out, "a", "b")
