@@ -252,7 +252,8 @@ def diagnose(paths: Sequence[str | Path], env: str | None = None, fitness: str =
             pg = fit.explain_part(pg, data, names, rng=rng, progress=step, tol=tol, residual=left)
             ok = pg.status in ("identified", "ambiguous")
             if ok:
-                b = replay.behaviour(ls, fx_mod.pack(pg.explanation.effects), seed=seed, fitness=fitness)
+                b, _ = closure.predicted_behaviour(ls, fx_mod.pack(pg.explanation.effects), range(ls.n_logs),
+                                                   seed, fitness)
                 ok = _survival_gap(b) <= 0.5 * surv_gap0
             pg.material = {**pg.material, "behaviour_survival_gap_s": surv_gap0, "material": ok,
                            "why": "changes the behaviour" if ok else "flips no decisions and does not "
