@@ -227,11 +227,11 @@ class SpecularReflection(Effect):
 
     Its form, the loss's shape, is read from the logs: ``soft_deg`` = 0 is a hard cut at
     the critical angle; > 0 a logistic ramp of that scale (deg) around it: each ray has
-    its own critical angle, critical_deg + soft_deg x logit(u^(1/trials)), u keyed by the ray
+    its own critical angle, critical_deg + soft_deg x logit(u^(1/trials)), u keyed by the ray and ping
     (``pieces.specular_threshold``), so the share of echoes lost at incidence a is
     p = 1 / (1 + exp(-(a - critical_deg) / soft_deg)) per echo trial, p^trials per ray of
     the fan (``trials``: the independent trials one ray stands for, a beam sampled finer
-    than the fan), deterministic from step to step.  ``gap.fit`` fits the soft form by the
+    than the fan), drawn anew per ray and ping (u keyed by seed, case, step, ray).  ``gap.fit`` fits the soft form by the
     likelihood of a loss drawn per echo trial and ping over a finer fan (``fit.SOFT_FAN_RAYS``
     rays, one trial each; the spec then says ``trials`` = its rays / the fan's)."""
 
@@ -672,7 +672,8 @@ def _slots_where(flag) -> np.ndarray:
 
 #: the slots that, away from their nominal value, make the pipeline keep state or draw
 #: random numbers, so that the next state is not a function of (pose, command) alone
-MEMORY_SLOTS = _slots_where(lambda c, p: c.stochastic or p in c.memory)
+MEMORY_SLOTS = _slots_where(lambda c, p: c.stochastic or p in c.memory or p == "soft_deg")
+#: (a soft specular loss is drawn per ray and ping: not memoryless, yet not stripped from the replays)
 #: the slots of the stochastic effects (the replays predict their mean: stripped)
 STOCHASTIC_SLOTS = _slots_where(lambda c, p: c.stochastic)
 for _a in (MEMORY_SLOTS, STOCHASTIC_SLOTS):

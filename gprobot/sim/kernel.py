@@ -53,7 +53,7 @@ def ray_effects(world, px, py, dx, dy, t, seg, max_t, fx, seed=0, case_key=0, st
     if seg < 0 or pieces.blind_ray(t, fx) or pieces.absorption_ray(world, seg, dx, dy, fx, seed, case_key,
                                                                       step, key):
         return max_t
-    return pieces.specular_ray(world, px, py, dx, dy, t, seg, max_t, fx, key)
+    return pieces.specular_ray(world, px, py, dx, dy, t, seg, max_t, fx, key, seed, case_key, step)
 
 
 @numba.njit(cache=True, nogil=True)

@@ -89,16 +89,17 @@ def blind_ray(t, fx):
 
 
 @numba.njit(cache=True, nogil=True)
-def specular_threshold(fx, key):
+def specular_threshold(fx, key, seed=0, case_key=0, step=0):
     """The critical angle (rad) of ray ``key`` (64 x sonar + ray): the slot's, or with a soft
     loss (``soft_deg`` > 0) the slot's plus soft x logit(u^(1/trials)), u keyed by the ray alone,
     so the share of rays that lose an echo at incidence a is p^trials, p the logistic
     1 / (1 + exp(-(a - crit) / soft)) (lost only when all its ``trials`` independent echo trials
-    are), and each ray keeps its threshold from step to step (the replays and the memo see the same)."""
+    are), drawn anew per ray and ping: u keyed by (seed, case, step, ray), as the physics of a
+    random loss has it (fixed thresholds made some sonars always lose what others always kept)."""
     crit = fx[_SPEC_ANGLE]
     soft = fx[_SPEC_SOFT]
     if soft > 0.0 and crit < 0.5 * math.pi:
-        u = hash_uniform(0, key, 0, 0, 17)
+        u = hash_uniform(seed, case_key, step, key, 17)
         if fx[_SPEC_TRIALS] > 1.0:
             u = u ** (1.0 / fx[_SPEC_TRIALS])
         crit += soft * math.log(u / (1.0 - u))
@@ -106,12 +107,12 @@ def specular_threshold(fx, key):
 
 
 @numba.njit(cache=True, nogil=True)
-def specular_ray(world, px, py, dx, dy, t, seg, max_t, fx, key=0):
+def specular_ray(world, px, py, dx, dy, t, seg, max_t, fx, key=0, seed=0, case_key=0, step=0):
     """Specular loss and multipath on a first hit (t, seg) of ray ``key``: the range reported
     (``max_t`` = no echo); the critical angle is :func:`specular_threshold`'s."""
     if fx[_SPEC_ANGLE] >= 0.5 * math.pi:
         return t
-    crit = fx[_SPEC_ANGLE] if fx[_SPEC_SOFT] == 0.0 else specular_threshold(fx, key)
+    crit = fx[_SPEC_ANGLE] if fx[_SPEC_SOFT] == 0.0 else specular_threshold(fx, key, seed, case_key, step)
     if incidence_rad(world, seg, dx, dy) <= crit:
         return t
     if fx[_SPEC_MODE] < 0.5:
