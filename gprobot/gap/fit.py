@@ -226,6 +226,11 @@ SOFT_CRIT_OFFSETS = (-9.0, -6.0, -3.0, 0.0)
 #: of the nominal +-15 deg: the nearest returning ray's range distribution needs more than
 #: the simulator's 5)
 SOFT_FAN_RAYS = 17
+#: the soft form's grid search reads about this many fit rows (evenly; its fit is then
+#: evaluated on all of them)
+SOFT_SEARCH_ROWS = 4000
+#: the mixture's sweep stops once P(no nearer echo) falls below this (the rest weighs less)
+PROD_CUT = 1e-12
 #: the soft form replaces the hard cut when it lowers the training NLL by this many nats per log
 SOFT_MIN_NATS = 5.0
 
@@ -357,6 +362,9 @@ def soft_specular_rows(L, T, A, B, A2, order, crit, soft, power, multi, offset, 
                     break
                 prod = prod / rem[j] * left
                 rem[j] = left
+                if prod < PROD_CUT:
+                    prod = 0.0                 # what is farther weighs < PROD_CUT in all: dropped
+                    break
             if l >= maxr - 1e-6:
                 if prod >= 1.0 - 1e-12:
                     continue                   # both at the maximum: a perfect match, no item
@@ -635,11 +643,13 @@ class SensingData(PartData):
             self._echoes = got = (key, arrs + (order,))
         return got[1]
 
-    def evaluate_soft(self, fx: np.ndarray, soft_rad: float | None = None) -> np.ndarray:
+    def evaluate_soft(self, fx: np.ndarray, soft_rad: float | None = None, stride: int = 1) -> np.ndarray:
         """:meth:`evaluate` of a soft specular loss (:func:`soft_specular_modelled`): the
         likelihood of a loss drawn per echo trial and ping, :func:`soft_specular_rows`
-        (``soft_rad``: another softness, e.g. ~0 for the hard cut over the same fan)."""
-        T, A, B, A2, order = self.echoes(fx)
+        (``soft_rad``: another softness, e.g. ~0 for the hard cut over the same fan;
+        ``stride``: every stride-th fit row only, for a search)."""
+        T, A, B, A2, order = (a[::stride] for a in self.echoes(fx))
+        L, log_of = self.L[::stride], self.log_of[::stride]
         sig = (round(float(fx[fx_mod.NOISE_ABS]), 9), round(float(fx[fx_mod.NOISE_REL]), 9))
         if sig not in self._tables:
             if len(self._tables) > 256:
@@ -650,13 +660,13 @@ class SensingData(PartData):
         # the slot holds the trials per ray of the simulator's fan; per ray of this fan:
         power = max(float(fx[fx_mod.SPECULAR_TRIALS]), 1.0) * self.ls.rp[kernel.RP_N_RAYS] / T.shape[2]
         soft = float(fx[fx_mod.SPECULAR_SOFT]) if soft_rad is None else soft_rad
-        out = soft_specular_rows(self.L, T, A, B, A2, order, float(fx[fx_mod.SPECULAR_ANGLE]), soft,
+        out = soft_specular_rows(L, T, A, B, A2, order, float(fx[fx_mod.SPECULAR_ANGLE]), soft,
                                  1.0 if abs(power - 1.0) < 1e-9 else power, fx[fx_mod.SPECULAR_MODE] >= 0.5,
                                  rob.sonar_offset_m, rob.sonar_limit_m,
                                  np.array(FloorDensity.RANGE_EDGES[1:-1]), dens, tail, ent, var,
                                  FloorDensity.R_MAX, FloorDensity.H)
         per_row = out.sum(axis=1)
-        return np.stack([np.bincount(self.log_of, per_row[:, q], minlength=self.n_logs) for q in range(4)])
+        return np.stack([np.bincount(log_of, per_row[:, q], minlength=self.n_logs) for q in range(4)])
 
     def _soft_specular_variant(self, context, train, fitted) -> list:
         """The specular loss in the soft form (``soft_deg`` > 0), fitted by the likelihood of
@@ -680,9 +690,12 @@ class SensingData(PartData):
         def eff(c, s):
             return fx_mod.SpecularReflection(critical_deg=float(c), multipath=mp, soft_deg=float(s), trials=trials)
 
+        stride = max(1, len(self.rows) // SOFT_SEARCH_ROWS)
+
         def grid(crits, softs):
             pts = [(c, s) for c in crits for s in softs]
-            return pts, np.array([self.evaluate(tuple(context) + (eff(c, s),))[0] for c, s in pts])
+            return pts, np.array([self.evaluate_soft(fx_mod.pack(tuple(context) + (eff(c, s),)), stride=stride)[0]
+                                  for c, s in pts])
         try:
             crits = [c for c in c0 + np.array(SOFT_CRIT_OFFSETS) if 5.0 <= c <= 80.0]
             pts, per_log = grid(crits, SOFT_GRID)
