@@ -167,3 +167,15 @@ def test_the_fit_reads_a_soft_loss_and_keeps_a_hard_cut_hard(spec_logs, tmp_path
     g = fit.fit_candidate(sh, fit.CANDIDATES["specular"], train, held)
     assert not (g.form or {}).get("shape") == "soft"
     assert g.values["specular"]["critical_deg"] == pytest.approx(18.0, abs=1.0)
+
+
+def test_the_soft_loss_is_drawn_per_ray_and_ping_and_reproducible():
+    soft = effects.pack(effects.parse_spec("specular:critical_deg=25,soft_deg=4"))
+    a = np.array([pieces.specular_threshold(soft, 7, 3, 1, s) for s in range(2000)])
+    b = np.array([pieces.specular_threshold(soft, 7, 3, 1, s) for s in range(2000)])
+    assert np.array_equal(a, b)                                  # keyed: the same seed draws the same
+    assert len(np.unique(a)) == len(a)                           # a new draw every ping
+    # one ray over many pings loses its echo at incidence 29 deg with the logistic's share
+    assert (np.degrees(a) < 29.0).mean() == pytest.approx(1.0 / (1.0 + np.exp(-(29.0 - 25.0) / 4.0)), abs=0.03)
+    other = np.array([pieces.specular_threshold(soft, 7, 4, 1, s) for s in range(2000)])
+    assert not np.array_equal(a, other)                          # another seed, other draws
