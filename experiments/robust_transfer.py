@@ -29,6 +29,9 @@ unit of replication; ``scipy.stats``); across pseudo-realities, a paired sign-fl
 on the per-reality survival shares (the pseudo-reality is the unit).
 
     python experiments/robust_transfer.py --validate 10 --seeds 8   # the run committed (see docs/robust.md)
+    python experiments/robust_transfer.py --validate 10 --seeds 16 --generations 30 --robust-poses per-configuration \
+        --pose-control                                    # figures/robust_transfer_g30_pc*
+    python experiments/robust_transfer.py --ceiling figures/robust_transfer_g30.json   # no reality gap
     python experiments/robust_transfer.py                 # the reduced run before champion validation
     python experiments/robust_transfer.py --full          # the size (hours on 2 cores)
     python experiments/robust_transfer.py --quick         # CI smoke: *_quick files
