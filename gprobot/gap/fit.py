@@ -226,9 +226,9 @@ SOFT_CRIT_OFFSETS = (-9.0, -6.0, -3.0, 0.0)
 #: of the nominal +-15 deg: the nearest returning ray's range distribution needs more than
 #: the simulator's 5)
 SOFT_FAN_RAYS = 17
-#: the soft form's grid search reads about this many fit rows (evenly; its fit is then
-#: evaluated on all of them)
-SOFT_SEARCH_ROWS = 4000
+#: a grid search under a soft specular loss (the soft form's own, and a pair partner's beside
+#: it) reads at most this many fit rows (evenly; its fit is then evaluated on all of them)
+SOFT_SEARCH_ROWS = 2000
 #: the mixture's sweep stops once P(no nearer echo) falls below this (the rest weighs less)
 PROD_CUT = 1e-12
 #: the soft form replaces the hard cut when it lowers the training NLL by this many nats per log
@@ -482,6 +482,11 @@ class PartData:
         """The same at the fitted values (sensing: with a floor specific to the model)."""
         return self.evaluate(effects)
 
+    def evaluate_search(self, effects: Sequence[fx_mod.Effect]) -> np.ndarray:
+        """:meth:`evaluate` for one point of a grid search (the fit is then evaluated in
+        full by :meth:`recheck`); sensing reads fewer rows where the likelihood is costly."""
+        return self.evaluate(effects)
+
     def variants(self, name: str, context=(), train=None, fitted=None) -> list:
         """Fits of effect ``name`` in a form read from the logs rather than the library's
         (``fitted``: the library form's fit)."""
@@ -621,26 +626,44 @@ class SensingData(PartData):
         S = self.predict(fx)
         return self.evaluate_prediction(S, fx[fx_mod.NOISE_ABS], fx[fx_mod.NOISE_REL])
 
-    def echoes(self, fx: np.ndarray) -> tuple:
-        """Per ray of each sonar at the fit rows' logged poses, what a specular loss acts on
-        (:func:`echoes_at_poses`: range, incidence, bounce range and incidence, the candidates'
-        order), for the geometry of ``fx`` (beam, blind zone) over a fan of :data:`SOFT_FAN_RAYS`
-        rays; the last one is kept."""
+    def search_stride(self) -> int:
+        """Every how many fit rows a grid search under a soft specular loss reads (at most
+        :data:`SOFT_SEARCH_ROWS` rows, evenly over the logs)."""
+        return max(1, -(-len(self.rows) // SOFT_SEARCH_ROWS))
+
+    def evaluate_search(self, effects):
+        """A grid point under a soft specular loss (its mixture likelihood costs ~0.1 s per
+        20 logs x 300 s) reads every :meth:`search_stride`-th row, as the soft form's own
+        search does, e.g. range noise fitted beside a soft loss in a pair; the fit's
+        values are then evaluated on all rows."""
+        fx = fx_mod.pack(effects)
+        if soft_specular_modelled(fx):
+            return self.evaluate_soft(fx, stride=self.search_stride())
+        return self.evaluate(effects)
+
+    def echoes(self, fx: np.ndarray, stride: int = 1) -> tuple:
+        """Per ray of each sonar at the logged poses of every ``stride``-th fit row, what a
+        specular loss acts on (:func:`echoes_at_poses`: range, incidence, bounce range and
+        incidence, the candidates' order), for the geometry of ``fx`` (beam, blind zone)
+        over a fan of :data:`SOFT_FAN_RAYS` rays; the last one per stride is kept."""
         f = fx_mod.strip_stochastic(fx)
         own = [fx_mod.SPECULAR_ANGLE, fx_mod.SPECULAR_MODE, fx_mod.SPECULAR_SOFT, fx_mod.SPECULAR_TRIALS]
         rp = self.ls.rp.copy()
         rp[kernel.RP_N_RAYS] = SOFT_FAN_RAYS
         f[own] = fx_mod.NOMINAL[own]
         key = tuple(np.round(f, 9)) + (rp[kernel.RP_N_RAYS],)
-        got = getattr(self, "_echoes", None)
+        kept = getattr(self, "_echoes", None) or {}
+        got = kept.get(stride)
         if got is None or got[0] != key:
+            rows = self.rows[::stride]
             rays = kernel.ray_table(self.ls.bearings, rp, f)
-            shape = (len(self.rows), rays.shape[0], rays.shape[1] - 1)
+            shape = (len(rows), rays.shape[0], rays.shape[1] - 1)
             arrs = tuple(np.empty(shape, dtype=np.float32) for _ in range(4))
             order = np.empty(shape[:2] + (2 * shape[2],), dtype=np.int8)
-            echoes_at_poses(self.ls.world.arrays, np.ascontiguousarray(self.ls.poses[self.rows]), rays,
+            echoes_at_poses(self.ls.world.arrays, np.ascontiguousarray(self.ls.poses[rows]), rays,
                             rp, f, *arrs, order)
-            self._echoes = got = (key, arrs + (order,))
+            kept[stride] = got = (key, arrs + (order,))
+            self._echoes = kept
         return got[1]
 
     def evaluate_soft(self, fx: np.ndarray, soft_rad: float | None = None, stride: int = 1) -> np.ndarray:
@@ -648,7 +671,7 @@ class SensingData(PartData):
         likelihood of a loss drawn per echo trial and ping, :func:`soft_specular_rows`
         (``soft_rad``: another softness, e.g. ~0 for the hard cut over the same fan;
         ``stride``: every stride-th fit row only, for a search)."""
-        T, A, B, A2, order = (a[::stride] for a in self.echoes(fx))
+        T, A, B, A2, order = self.echoes(fx, stride)
         L, log_of = self.L[::stride], self.log_of[::stride]
         sig = (round(float(fx[fx_mod.NOISE_ABS]), 9), round(float(fx[fx_mod.NOISE_REL]), 9))
         if sig not in self._tables:
@@ -690,7 +713,7 @@ class SensingData(PartData):
         def eff(c, s):
             return fx_mod.SpecularReflection(critical_deg=float(c), multipath=mp, soft_deg=float(s), trials=trials)
 
-        stride = max(1, len(self.rows) // SOFT_SEARCH_ROWS)
+        stride = self.search_stride()
 
         def grid(crits, softs):
             pts = [(c, s) for c in crits for s in softs]
@@ -986,7 +1009,7 @@ def fit_candidate(data: PartData, cand: Candidate, train: Sequence[int], held: S
         per_log = np.full((len(pts), data.n_logs), np.inf)
         for g, v in enumerate(pts):
             if _valid(cand, v):
-                per_log[g] = data.evaluate(tuple(context) + (cand.effect(v),))[0]
+                per_log[g] = data.evaluate_search(tuple(context) + (cand.effect(v),))[0]
         return pts, shape, per_log
 
     coarse = cand.coarse
