@@ -23,6 +23,11 @@ def test_stochastic_means_a_random_effect_is_on():
     assert not closure.stochastic(fx_mod.pack(fx_mod.parse_spec("ring:period_s=0.4;latency:latency_s=0.3")))
     assert closure.stochastic(fx_mod.pack(fx_mod.parse_spec("noise:sigma_m=0.01,rel=0")))
     assert closure.stochastic(fx_mod.pack(fx_mod.parse_spec("crosstalk:p=0.2")))
+    # a soft specular loss is drawn per ray and ping (kept by the replays, so not stripped):
+    # its behaviour is a mean over draws too; the hard cut is deterministic
+    assert closure.stochastic(fx_mod.pack(fx_mod.parse_spec("specular:critical_deg=20,soft_deg=3,trials=3.4")))
+    assert not closure.stochastic(fx_mod.pack(fx_mod.parse_spec("specular:critical_deg=20,multipath=1")))
+    assert fx_mod.SPECULAR_SOFT in fx_mod.MEMORY_SLOTS and fx_mod.SPECULAR_SOFT not in fx_mod.STOCHASTIC_SLOTS
 
 
 def test_a_deterministic_correction_is_one_rerun_bit_for_bit(noisy_logs):

@@ -44,9 +44,9 @@ BEHAVIOUR_SEEDS = 5
 
 
 def stochastic(fx: np.ndarray) -> bool:
-    """Whether ``fx`` draws random numbers in the loop (range noise, cross-talk: the
-    library's stochastic effects on; ``effects.STOCHASTIC_SLOTS``)."""
-    s = fx_mod.STOCHASTIC_SLOTS
+    """Whether ``fx`` draws random numbers in the loop (range noise, cross-talk, a soft
+    specular loss: ``effects.DRAWING_SLOTS``)."""
+    s = fx_mod.DRAWING_SLOTS
     return bool(np.any(np.asarray(fx)[s] != fx_mod.NOMINAL[s]))
 
 

@@ -74,6 +74,8 @@ class Effect:
     * ``slots``: parameter -> index in the parameter vector; ``off``: parameter ->
       the slot value of the nominal simulator (default 0.0);
     * flags: ``stochastic`` (draws keyed random numbers: the replays strip it),
+      ``draws`` (the parameters that, away from their off value, make the effect draw
+      keyed random numbers per ping while the replays keep it: the soft specular loss),
       ``memory`` (the parameters that, when on, make a period depend on more than
       the pose and the command in force: latency, ring timing, a decaying battery),
       ``odometry_only`` (changes the logged odometry, never the motion),
@@ -100,6 +102,7 @@ class Effect:
     slots: ClassVar[dict] = {}
     off: ClassVar[dict] = {}
     stochastic: ClassVar[bool] = False
+    draws: ClassVar[tuple] = ()
     memory: ClassVar[tuple] = ()
     odometry_only: ClassVar[bool] = False
     commands_determine: ClassVar[bool] = True
@@ -251,6 +254,7 @@ class SpecularReflection(Effect):
     discrete: ClassVar[tuple] = ("multipath",)
     blind: ClassVar[dict] = {"critical_deg": [(10.0, 50.0)], "multipath": [(0, 1)]}
     form_params: ClassVar[tuple] = ("soft_deg", "trials")
+    draws: ClassVar[tuple] = ("soft_deg",)       # a soft loss is drawn per ray and ping
     piece: ClassVar[str] = "specular_ray"
     critical_deg: float = 22.5
     multipath: int = 0
@@ -672,11 +676,14 @@ def _slots_where(flag) -> np.ndarray:
 
 #: the slots that, away from their nominal value, make the pipeline keep state or draw
 #: random numbers, so that the next state is not a function of (pose, command) alone
-MEMORY_SLOTS = _slots_where(lambda c, p: c.stochastic or p in c.memory or p == "soft_deg")
+MEMORY_SLOTS = _slots_where(lambda c, p: c.stochastic or p in c.memory or p in c.draws)
 #: (a soft specular loss is drawn per ray and ping: not memoryless, yet not stripped from the replays)
 #: the slots of the stochastic effects (the replays predict their mean: stripped)
 STOCHASTIC_SLOTS = _slots_where(lambda c, p: c.stochastic)
-for _a in (MEMORY_SLOTS, STOCHASTIC_SLOTS):
+#: the slots that, away from their nominal value, make the closed loop draw random numbers:
+#: the stochastic effects and the ``draws`` parameters (a soft specular loss)
+DRAWING_SLOTS = _slots_where(lambda c, p: c.stochastic or p in c.draws)
+for _a in (MEMORY_SLOTS, STOCHASTIC_SLOTS, DRAWING_SLOTS):
     _a.setflags(write=False)
 
 
