@@ -713,11 +713,9 @@ class SensingData(PartData):
         def eff(c, s):
             return fx_mod.SpecularReflection(critical_deg=float(c), multipath=mp, soft_deg=float(s), trials=trials)
 
-        stride = self.search_stride()
-
         def grid(crits, softs):
             pts = [(c, s) for c in crits for s in softs]
-            return pts, np.array([self.evaluate_soft(fx_mod.pack(tuple(context) + (eff(c, s),)), stride=stride)[0]
+            return pts, np.array([self.evaluate_search(tuple(context) + (eff(c, s),))[0]
                                   for c, s in pts])
         try:
             crits = [c for c in c0 + np.array(SOFT_CRIT_OFFSETS) if 5.0 <= c <= 80.0]
