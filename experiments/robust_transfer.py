@@ -31,6 +31,8 @@ on the per-reality survival shares (the pseudo-reality is the unit).
     python experiments/robust_transfer.py --validate 10 --seeds 8   # the run committed (see docs/robust.md)
     python experiments/robust_transfer.py --validate 10 --seeds 16 --generations 30 --robust-poses per-configuration \
         --pose-control                                    # figures/robust_transfer_g30_pc*
+    python experiments/robust_transfer.py --validate 10 --seeds 8 --generations 30 --robust-poses all \
+        --pose-control                                    # figures/robust_transfer_g30_all*
     python experiments/robust_transfer.py --ceiling figures/robust_transfer_g30.json   # no reality gap
     python experiments/robust_transfer.py                 # the reduced run before champion validation
     python experiments/robust_transfer.py --full          # the issue's size (hours on 2 cores)
@@ -51,6 +53,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common  # noqa: E402  (puts the repository on sys.path)
+from gprobot.config import ROBUST_POSES  # noqa: E402
 
 TEST_RUNS = 10          # paper 4.3: the best individual was tested 10 times
 PASS = 8                # ... and survived 8 of them
@@ -486,9 +489,13 @@ def main(argv=None) -> int:
                     help="GP runs per set (default: the size's, 4 reduced, 8 full)")
     ap.add_argument("--generations", type=int, default=None, metavar="G",
                     help="GP generations per run (default: the size's, 15 reduced, 20 full)")
-    ap.add_argument("--robust-poses", choices=("shared", "per-configuration"), default="shared",
+    ap.add_argument("--robust-poses", choices=ROBUST_POSES, default="shared",
                     help="the robust sets' fitness cases: the same start poses in every configuration (shared, "
-                         "the default) or each configuration its own jittered ones (gprobot evolve --robust-poses)")
+                         "the default), each configuration its own jittered ones (per-configuration) or every "
+                         "configuration on all of those (all); gprobot evolve --robust-poses, docs/robust.md")
+    ap.add_argument("--sets", default=",".join(ROBUST), metavar="SET,SET",
+                    help="the robust sets to run (default: all three); nominal and corrected always run (from the "
+                         "cache when they ran before), e.g. --sets robust-grid,robust-diagnosis to fit a budget")
     ap.add_argument("--compare", type=Path, nargs=2, default=None, metavar=("A.json", "B.json"),
                     help="no runs: compare two finished runs of the same seeds set by set (B against A, paired per "
                          "GP run); writes OUT/<B stem>_vs_<A stem>.json and .md")
@@ -509,7 +516,10 @@ def main(argv=None) -> int:
                         help="an existing Dask cluster (tcp://HOST:PORT), or 'inline' (no Dask)")
     a = ap.parse_args(argv)
     global METHODS
-    METHODS = BASE_METHODS + ((POSE_CONTROL,) if a.pose_control else ())
+    chosen = [x.strip() for x in a.sets.split(",") if x.strip()]
+    if not chosen or any(x not in ROBUST for x in chosen):
+        ap.error(f"--sets takes a comma-separated list of {', '.join(ROBUST)}, got {a.sets!r}")
+    METHODS = BASE_METHODS[:2] + tuple(m for m in ROBUST if m in chosen) + ((POSE_CONTROL,) if a.pose_control else ())
     if a.compare:
         import json
         A, B = (json.loads(x.read_text()) for x in a.compare)
@@ -560,7 +570,7 @@ def main(argv=None) -> int:
     name = "robust_transfer_quick" if size in ("tiny", "quick") else "robust_transfer"
     cache = a.cache or Path(a.out if size == "tiny" else _common.ROOT / "runs") / \
         f"{name}_{size}{f'_v{a.validate}' if a.validate else ''}{f'k{a.validate_candidates}' if a.validate_candidates else ''}" \
-        f"{'_pc' if a.robust_poses != 'shared' else ''}_cache"
+        f"{ {'shared': '', 'per-configuration': '_pc'}.get(a.robust_poses, '_' + a.robust_poses)}_cache"
     scheduler = a.scheduler or ("inline" if (a.workers or 2) == 1 else None)
     from gprobot import robust, runner
     t0 = time.perf_counter()
@@ -583,6 +593,8 @@ def main(argv=None) -> int:
     for s in gp_seeds:
         base = {"task": "evolve", **common, "gp_seed": s, "test_seed": test_seed}
         for m, conf in (("nominal", None), ("robust-grid", grid_conf), ("robust-random", robust.to_json(rand))):
+            if m not in METHODS:
+                continue
             etasks.append({**base, "method": m, "sim_spec": "none", "configurations": conf, "test_in": reals,
                            **(rposes if conf is not None else {})})
             keys.append((m, None, s))
@@ -595,6 +607,8 @@ def main(argv=None) -> int:
             draws = robust.diagnosis_draws(d, st["diag_n"], a.seed, spec=f"diagnosis of {r['key']}")
             etasks.append({**base, "method": "corrected", "sim_spec": d["spec"], "configurations": None, "test_in": [r]})
             keys.append(("corrected", r["key"], s))
+            if "robust-diagnosis" not in METHODS:
+                continue
             etasks.append({**base, "method": "robust-diagnosis", "sim_spec": "none",
                            "configurations": [[{"effect": e.name, **e.magnitudes()} for e in c] for c in draws],
                            "test_in": [r], **rposes})
@@ -610,7 +624,8 @@ def main(argv=None) -> int:
            "settings": {**st, "size": size, "seed": a.seed, "gp_seeds": gp_seeds, "test_runs": TEST_RUNS,
                         "pass": PASS, "workers": a.workers, "controllers_logged": PROGS,
                         "grid_configurations": len(grid_conf),
-                        "random": f"random:{st['random_n']}:{RANDOM_BODY}", "kinds": list(st["kinds"])},
+                        "random": f"random:{st['random_n']}:{RANDOM_BODY}", "kinds": list(st["kinds"]),
+                        "sets": list(METHODS)},
            "realities": [{**r, "diagnosis": diags[r["key"]]} for r in reals],
            **summarise(reals, diags, runs, st),
            "best_programs": {f"{m}|{rk or '*'}|{s}": res["best"] for (m, rk, s), res in zip(keys, eres)},

@@ -154,7 +154,7 @@ class GPConfig:
 
 
 #: how a robust run's configurations get their fitness-case start poses (``RobustConfig.poses``)
-ROBUST_POSES = ("shared", "per-configuration")
+ROBUST_POSES = ("shared", "per-configuration", "all")
 
 
 @dataclass(frozen=True)
@@ -164,12 +164,21 @@ class RobustConfig:
     #: ``shared``: every configuration runs the same fitness cases (the environment's first start
     #: poses); ``per-configuration``: configuration 0 runs those, each further configuration its own
     #: jittered start poses drawn from the run's seed, cycling through all the environment's start
-    #: positions (K configurations x C cases see K x C poses at the cost of K x C)
+    #: positions (K configurations x C cases see K x C poses at the cost of K x C); ``all``: every
+    #: configuration runs the union of those poses (at least ``all_min_poses`` of them, below), at the
+    #: cost of K x K x C
     poses: str = "shared"
+    #: under ``poses="all"``: the union is taken over max(K, ceil(all_min_poses / C)) configurations'
+    #: per-configuration poses, so a small set still trains on this many poses.  12 because the pose
+    #: control (the nominal simulator on 4 x 3 per-configuration poses, docs/robust.md) passed the test
+    #: poses in every run, while the 2-configuration diagnosis set on 2 x 3 poses passed in 67 %
+    all_min_poses: int = 12
 
     def __post_init__(self) -> None:
         if self.poses not in ROBUST_POSES:
             raise ValueError(f"RobustConfig.poses must be one of {ROBUST_POSES}, got {self.poses!r}")
+        if not (isinstance(self.all_min_poses, int) and self.all_min_poses >= 1):
+            raise ValueError(f"RobustConfig.all_min_poses must be an integer >= 1, got {self.all_min_poses!r}")
 
 
 @dataclass(frozen=True)

@@ -4,8 +4,8 @@ A *configuration* is a tuple of effects (``gprobot.sim.effects``) switched on in
 the simulator; a *configuration set* is what ``gprobot evolve --robust SPEC``
 evaluates every individual in.  :class:`RobustFitness` holds one
 :class:`~gprobot.sim.simulator.Simulator` per configuration (each with its own
-behavioural memo and program cache; all with the same fitness-case start poses
-and noise seed), evaluates the population in each with the batched kernel and
+behavioural memo and program cache; all with the same noise seed and, by default,
+the same fitness-case start poses: ``RobustConfig.poses``), evaluates the population in each with the batched kernel and
 aggregates the per-configuration raw fitnesses by a rule.
 
 SPEC (``docs/robust.md`` has the full grammar and the reasons):
@@ -409,6 +409,9 @@ class RobustFitness:
         per_conf = [cases] * len(configurations)
         if self.poses == "per-configuration":
             per_conf = configuration_poses(world, cases, len(configurations), seed)
+        elif self.poses == "all":
+            per_conf = [all_poses(world, cases, len(configurations), seed)] * len(configurations)
+            _check_simulations(len(configurations), len(per_conf[0]))
         self.simulators = [Simulator(world, cases=cs, robot=robot or RobotConfig(), sonar=sonar or SonarConfig(),
                                      effects=merged(base, c), fitness=fitness, seed=seed, threads=threads,
                                      memo=memo, memo_mb=mb)
@@ -443,6 +446,7 @@ TRAINING_POSE_KEY = 0x7C0F
 def configuration_poses(world, cases: int, k: int, seed: int) -> list:
     """The fitness-case start poses of ``k`` configurations under ``poses="per-configuration"``.
 
+    (``poses="all"`` runs every configuration on their union, :func:`all_poses`.)
     Configuration 0 runs the environment's first ``cases`` start poses (the plain run's cases);
     configuration i >= 1 runs ``cases`` jittered copies (the gap recorder's jitter, as the tests use)
     of the environment's start poses ``(i * cases + j) mod P``, so the set cycles through all P of
@@ -458,6 +462,30 @@ def configuration_poses(world, cases: int, k: int, seed: int) -> list:
     # start_poses(world, n_env + m)[n_env + r] is a jittered copy of start pose r mod n_env
     jittered = start_poses(world, n_env + k * cases, key)[n_env:] if k > 1 else np.empty((0, 3))
     return [world.start_poses[:cases].copy()] + [jittered[i * cases:(i + 1) * cases] for i in range(1, k)]
+
+
+def all_poses(world, cases: int, k: int, seed: int) -> np.ndarray:
+    """The fitness-case start poses every configuration runs under ``poses="all"``, shape (n, 3).
+
+    The union (in order) of :func:`configuration_poses` for max(k, ceil(m / cases)) configurations,
+    m = ``RobustConfig.all_min_poses``: the poses ``per-configuration`` gives ``k`` configurations
+    (K x C of them), extended by further configurations' poses where that is fewer than m (a
+    2-configuration set still trains on 12 poses).  Same seed, same poses; a resume rebuilds them."""
+    from .config import RobustConfig
+    if not (isinstance(cases, (int, np.integer)) and cases >= 1):
+        raise ValueError("--robust-poses all needs a number of fitness cases, not explicit poses")
+    groups = max(int(k), -(-RobustConfig.all_min_poses // int(cases)))
+    return np.concatenate(configuration_poses(world, cases, groups, seed))
+
+
+#: most simulations of one individual under ``poses="all"`` (configurations x poses)
+MAX_ALL_SIMULATIONS = 10_000
+
+
+def _check_simulations(k: int, n_poses: int) -> None:
+    if k * n_poses > MAX_ALL_SIMULATIONS:
+        raise ValueError(f"--robust-poses all: {k} configurations x {n_poses} poses = {k * n_poses} simulations per "
+                         f"individual; at most {MAX_ALL_SIMULATIONS} (use per-configuration, or fewer configurations)")
 
 
 # --------------------------------------------------------------------------- champion validation
@@ -551,6 +579,7 @@ def summary_line(settings: dict) -> str | None:
     if not settings.get("robust"):
         return None
     k = len(settings.get("robust_configurations", ()))
-    poses = "; start poses per configuration" if settings.get("robust_poses") == "per-configuration" else ""
+    poses = {"per-configuration": "; start poses per configuration",
+             "all": "; every configuration on all the start poses"}.get(settings.get("robust_poses"), "")
     return (f"robust    {k} configurations ({settings['robust']}), rule {settings.get('robust_rule', DEFAULT_RULE)}{poses}; "
             "the case lines below are in the simulator without them")

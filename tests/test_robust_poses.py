@@ -202,3 +202,97 @@ def test_compare_runs_pairs_the_same_gp_runs():
     assert (d["runs"], d["runs_better"], d["runs_worse"]) == (4, 1, 0)
     assert 0 < d["paired_permutation_p_per_run"] <= 1
     assert "| robust-grid | 22/40, 50 % | 33/40, 75 % | 1 / 1 |" in rt.compare_markdown(out, "a", "b")
+
+
+# --------------------------------------------------------------------------- every configuration on all the poses
+def test_all_poses_are_the_per_configuration_union_at_least_the_minimum():
+    world = load_world("corridor")
+    m = RobustConfig().all_min_poses
+    big = robust.all_poses(world, 3, 5, seed=11)              # 5 x 3 = 15 >= the minimum: the plain union
+    assert np.array_equal(big, np.concatenate(robust.configuration_poses(world, 3, 5, seed=11)))
+    small = robust.all_poses(world, 3, 2, seed=11)            # 2 x 3 = 6 < the minimum: extended to it
+    assert len(small) == -(-m // 3) * 3 >= m
+    assert np.array_equal(small[:6], np.concatenate(robust.configuration_poses(world, 3, 2, seed=11)))
+    assert np.array_equal(small, big[:len(small)])
+    assert np.array_equal(robust.all_poses(world, 3, 2, seed=11), small)
+    assert not np.array_equal(robust.all_poses(world, 3, 2, seed=12), small)
+    with pytest.raises(ValueError):
+        robust.all_poses(world, world.start_poses[:2], 2, seed=1)   # explicit poses
+    with pytest.raises(ValueError):
+        RobustConfig(all_min_poses=0)
+
+
+def test_all_fitness_runs_every_configuration_on_every_pose():
+    cs = robust.parse(GRID, seed=0)
+    rf = robust.RobustFitness(cs, "q0.25", "corridor", cases=2, robot=SHORT, seed=4, threads=1, poses="all")
+    poses = robust.all_poses(load_world("corridor"), 2, len(cs), seed=4)
+    assert len(poses) == max(len(cs) * 2, RobustConfig().all_min_poses)
+    assert all(np.array_equal(s.starts, poses) for s in rf.simulators)
+    pop = Population.from_sexprs(PROGRAMS)
+    got = rf(pop, 0)
+    per = [Simulator("corridor", cases=poses, robot=SHORT, seed=4, threads=1, memo=False, effects=c).evaluate_cases(pop)
+           for c in cs.configurations]
+    assert np.array_equal(got.raw, robust.aggregate(np.stack([p.raw for p in per]), "q0.25"))
+    assert np.array_equal(got.extras["success"], np.all([p.success for p in per], axis=0))
+    pc = robust.RobustFitness(cs, "q0.25", "corridor", cases=2, robot=SHORT, seed=4, threads=1, poses="per-configuration")
+    assert not np.array_equal(pc(pop, 0).raw, got.raw)
+    with pytest.raises(ValueError, match="simulations per individual"):
+        robust.RobustFitness(robust.parse("random:1000:latency:latency_s=0..1", 0), "mean", "corridor", cases=3,
+                             poses="all")
+
+
+CLI_ALL = tuple("all" if a == "per-configuration" else a for a in CLI)
+
+
+def test_cli_all_run_stores_its_setting_and_resumes_exactly(tmp_path, capsys, monkeypatch):
+    whole = tmp_path / "whole"
+    assert run_cli("evolve", *CLI_ALL, "--out", whole) == 0
+    assert "every configuration on all the start poses" in capsys.readouterr().out
+    assert robust.cli_settings("grid:latency:latency_s=0|0.5", None, 5, "all")["robust_poses"] == "all"
+    real_run = evolve.run
+
+    def stopping_run(*a, progress=None, **kw):
+        def stop(g, st):
+            progress(g, st)
+            raise KeyboardInterrupt
+        return real_run(*a, progress=stop, **kw)
+    cut = tmp_path / "cut"
+    monkeypatch.setattr(evolve, "run", stopping_run)
+    assert run_cli("evolve", *CLI_ALL, "--out", cut) == 130
+    monkeypatch.setattr(evolve, "run", real_run)
+    assert run_cli("evolve", "--resume", cut, "--no-progress") == 0
+    assert (cut / "stats.jsonl").read_text() == (whole / "stats.jsonl").read_text()
+    pc = tmp_path / "pc"
+    assert run_cli("evolve", *CLI, "--out", pc) == 0
+    assert (pc / "stats.jsonl").read_text() != (whole / "stats.jsonl").read_text()
+    capsys.readouterr()
+    assert run_cli("evolve", "--robust-poses", "all", "--out", tmp_path / "x") == 2
+    assert "goes with --robust" in capsys.readouterr().err
+    assert run_cli("evolve", *CLI_ALL, "--fitness-cases", "6", "--out", tmp_path / "y") == 2   # 6 > 5 start poses
+    assert capsys.readouterr().err.strip().count("\n") == 0
+
+
+def test_experiment_all_poses_on_some_sets(tmp_path, monkeypatch):
+    import numba
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import robust_transfer as rt
+    monkeypatch.setenv("NUMBA_NUM_THREADS", str(numba.config.NUMBA_NUM_THREADS))
+    canned = {"verdict": "identified", "spec": "latency:latency_s=0.3",
+              "effects": [{"name": "latency", "values": {"latency_s": 0.3}, "uncertainty": {"latency_s": 0.05}}],
+              "ambiguous_with": [], "seconds": 0.0}
+    monkeypatch.setattr(rt, "diagnose_task", lambda t: dict(canned))
+    seen = []
+    real_task = rt.evolve_task
+    monkeypatch.setattr(rt, "evolve_task", lambda t: (seen.append(t), real_task(t))[1])
+    assert rt.main(["--tiny", "--out", str(tmp_path), "--workers", "1", "--robust-poses", "all",
+                    "--sets", "robust-grid", "--pose-control"]) == 0
+    doc = json.loads((tmp_path / "robust_transfer_quick.json").read_text())
+    assert [r["method"] for r in doc["table"]] == ["nominal", "corrected", "robust-grid", rt.POSE_CONTROL]
+    by = {t["method"]: t for t in seen}
+    assert set(by) == {"nominal", "corrected", "robust-grid", rt.POSE_CONTROL}
+    assert by["robust-grid"]["robust_poses"] == "all"
+    assert by[rt.POSE_CONTROL]["robust_poses"] == "per-configuration"     # the control's task (and cache key) kept
+    assert "robust_poses" not in by["nominal"] and "robust_poses" not in by["corrected"]
+    with pytest.raises(SystemExit):
+        rt.main(["--tiny", "--out", str(tmp_path), "--sets", "robust-nothing"])
+    rt.METHODS = rt.BASE_METHODS

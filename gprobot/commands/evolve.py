@@ -6,7 +6,7 @@ import sys
 import time
 from pathlib import Path
 
-from ..config import GPConfig, RobotConfig
+from ..config import ROBUST_POSES, GPConfig, RobotConfig, RobustConfig
 from . import common
 
 DEFAULT_SEED = 1          # the seed of a run given none
@@ -37,10 +37,12 @@ def register(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robust-rule", metavar="RULE", default=None,
                    help="with --robust: aggregate the configurations' fitness by mean, worst or qP "
                         "(default: q0.25: good in 3 of 4 configurations)")
-    p.add_argument("--robust-poses", choices=("shared", "per-configuration"), default=None,
-                   help="with --robust: every configuration on the same fitness cases (shared, the default) or "
+    p.add_argument("--robust-poses", choices=ROBUST_POSES, default=None,
+                   help="with --robust: every configuration on the same fitness cases (shared, the default); "
                         "each configuration on its own jittered start poses from the seed, cycling through all "
-                        "the environment's start positions (per-configuration; docs/robust.md)")
+                        "the environment's start positions (per-configuration); or every configuration on the "
+                        "union of those poses, at least RobustConfig.all_min_poses = "
+                        f"{RobustConfig.all_min_poses} of them (all: K times the cost; docs/robust.md)")
     p.add_argument("--validate", type=int, default=None, metavar="N",
                    help="champion validation: re-evaluate the last generation's top "
                         f"{GPConfig.validation_candidates} and the best so far on N fresh start poses "
