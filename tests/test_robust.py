@@ -1,17 +1,17 @@
 """Robust evaluation across simulator configurations (gprobot/robust.py, docs/robust.md)."""
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from gprobot import cli, evolve, robust
+from gprobot import robust
 from gprobot.config import RobotConfig
 from gprobot.errors import UsageError
 from gprobot.sim import effects as fx
 from gprobot.sim.simulator import Simulator
 from gprobot.tree import Population
+
+from _robust_util import experiment, run_cli, run_cli_stopped
 
 PROGRAMS = ["(IFLTE FR FL TL TR)", "(IFLTE FL EDG TR (IFLTE FR EDG TL RHALT))", "TL", "(IFLTE BL FL FL TL)",
             "(PROGN2 FM TR)"]
@@ -206,10 +206,6 @@ def test_same_seed_same_run_for_any_thread_count():
     assert out["1,8"]["history"] != out["1,7"]["history"]
 
 
-def run_cli(*args):
-    return cli.main([str(a) for a in args])
-
-
 ROBUST_CLI = ("--robust", "grid:latency:latency_s=0|0.5", "--robust-rule", "worst", "--population", "10",
               "--generations", "2", "--fitness-cases", "1", "--seed", "5", "--no-progress", "--threads", "1")
 
@@ -223,17 +219,8 @@ def test_cli_robust_run_and_resume(tmp_path, capsys, monkeypatch):
     assert len(stats) == 2 and "mean_success_share" in stats[0] and "best_worst_survival_s" in stats[0]
 
     # stop a second run after its first generation (the checkpoint is written before progress is called)
-    real_run = evolve.run
-
-    def stopping_run(*a, progress=None, **kw):
-        def stop(g, st):
-            progress(g, st)
-            raise KeyboardInterrupt
-        return real_run(*a, progress=stop, **kw)
     cut = tmp_path / "cut"
-    monkeypatch.setattr(evolve, "run", stopping_run)
-    assert run_cli("evolve", *ROBUST_CLI, "--out", cut) == 130       # the CLI's exit status for Ctrl-C
-    monkeypatch.setattr(evolve, "run", real_run)
+    assert run_cli_stopped("evolve", *ROBUST_CLI, "--out", cut) == 130       # the CLI's exit status for Ctrl-C
     assert len((cut / "stats.jsonl").read_text().splitlines()) == 1
     assert run_cli("evolve", "--resume", cut, "--no-progress") == 0
     assert (cut / "stats.jsonl").read_text() == (whole / "stats.jsonl").read_text()
@@ -263,8 +250,7 @@ def test_experiment_smoke(tmp_path, monkeypatch):
     """The whole pipeline at tiny sizes.  The diagnosis itself is tested in test_gap.py and costs a
     minute here, so a canned (ambiguous) diagnosis stands in for it."""
     import numba
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-    import robust_transfer
+    robust_transfer = experiment()
     monkeypatch.setenv("NUMBA_NUM_THREADS", str(numba.config.NUMBA_NUM_THREADS))
     monkeypatch.setattr(robust_transfer, "diagnose_task", lambda t: dict(CANNED_DIAGNOSIS))
     assert robust_transfer.main(["--tiny", "--out", str(tmp_path), "--workers", "1", "--validate", "2"]) == 0

@@ -1,19 +1,18 @@
 """Per-configuration start poses of a robust run (RobustConfig.poses, docs/robust.md) and the
 experiment's ceiling check (controllers on the test poses without a reality gap)."""
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from gprobot import cli, evolve, robust
+from gprobot import robust
 from gprobot.config import RobotConfig, RobustConfig
 from gprobot.errors import UsageError
-from gprobot.sim import effects as fx
 from gprobot.sim.simulator import Simulator
 from gprobot.sim.world import load_world
 from gprobot.tree import Population
+
+from _robust_util import experiment, run_cli, run_cli_stopped
 
 PROGRAMS = ["(IFLTE FR FL TL TR)", "(IFLTE FL EDG TR (IFLTE FR EDG TL RHALT))", "TL", "(IFLTE BL FL FL TL)"]
 SHORT = RobotConfig(time_limit_s=20.0)
@@ -83,10 +82,6 @@ def test_settings_store_the_poses_only_when_not_the_default():
         robust.cli_settings(GRID, None, 3, "sometimes")
 
 
-def run_cli(*args):
-    return cli.main([str(a) for a in args])
-
-
 CLI = ("--robust", "grid:latency:latency_s=0|0.5", "--robust-poses", "per-configuration", "--population", "8",
        "--generations", "2", "--fitness-cases", "1", "--seed", "5", "--no-progress", "--threads", "1")
 
@@ -95,17 +90,8 @@ def test_cli_per_configuration_run_resumes_exactly(tmp_path, capsys, monkeypatch
     whole = tmp_path / "whole"
     assert run_cli("evolve", *CLI, "--out", whole) == 0
     assert "start poses per configuration" in capsys.readouterr().out
-    real_run = evolve.run
-
-    def stopping_run(*a, progress=None, **kw):
-        def stop(g, st):
-            progress(g, st)
-            raise KeyboardInterrupt
-        return real_run(*a, progress=stop, **kw)
     cut = tmp_path / "cut"
-    monkeypatch.setattr(evolve, "run", stopping_run)
-    assert run_cli("evolve", *CLI, "--out", cut) == 130
-    monkeypatch.setattr(evolve, "run", real_run)
+    assert run_cli_stopped("evolve", *CLI, "--out", cut) == 130
     assert run_cli("evolve", "--resume", cut, "--no-progress") == 0
     assert (cut / "stats.jsonl").read_text() == (whole / "stats.jsonl").read_text()
     shared = tmp_path / "shared"
@@ -122,8 +108,7 @@ def test_cli_per_configuration_run_resumes_exactly(tmp_path, capsys, monkeypatch
 def test_ceiling_tests_on_the_test_poses_in_the_training_simulators():
     """The ceiling's counts are the tests' own (same poses, same noise seed) in a reality with the
     training configuration's effects: checked against test_in directly."""
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-    import robust_transfer as rt
+    rt = experiment()
     T, seed = 30.0, 1
     grid = "grid:latency:latency_s=0|1"
     prog = "(IFLTE FL EDG TR (IFLTE FR EDG TL RHALT))"
@@ -155,8 +140,7 @@ def test_experiment_with_per_configuration_poses_and_the_pose_control(tmp_path, 
     """The pipeline at tiny size with --robust-poses per-configuration and --pose-control (a canned
     diagnosis stands in for the real one, as in test_robust.py)."""
     import numba
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-    import robust_transfer as rt
+    rt = experiment()
     monkeypatch.setenv("NUMBA_NUM_THREADS", str(numba.config.NUMBA_NUM_THREADS))
     canned = {"verdict": "identified", "spec": "latency:latency_s=0.3",
               "effects": [{"name": "latency", "values": {"latency_s": 0.3}, "uncertainty": {"latency_s": 0.05}}],
@@ -185,8 +169,7 @@ def test_experiment_with_per_configuration_poses_and_the_pose_control(tmp_path, 
 
 
 def test_compare_runs_pairs_the_same_gp_runs():
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-    import robust_transfer as rt
+    rt = experiment()
     def doc(grid, diag):
         return {"settings": {"seeds": 2}, "table": [
             {"method": "robust-grid", "cells": {"r1": {"per_run_survived": grid[0]}, "r2": {"per_run_survived": grid[1]}}},
@@ -249,17 +232,8 @@ def test_cli_all_run_stores_its_setting_and_resumes_exactly(tmp_path, capsys, mo
     assert run_cli("evolve", *CLI_ALL, "--out", whole) == 0
     assert "every configuration on all the start poses" in capsys.readouterr().out
     assert robust.cli_settings("grid:latency:latency_s=0|0.5", None, 5, "all")["robust_poses"] == "all"
-    real_run = evolve.run
-
-    def stopping_run(*a, progress=None, **kw):
-        def stop(g, st):
-            progress(g, st)
-            raise KeyboardInterrupt
-        return real_run(*a, progress=stop, **kw)
     cut = tmp_path / "cut"
-    monkeypatch.setattr(evolve, "run", stopping_run)
-    assert run_cli("evolve", *CLI_ALL, "--out", cut) == 130
-    monkeypatch.setattr(evolve, "run", real_run)
+    assert run_cli_stopped("evolve", *CLI_ALL, "--out", cut) == 130
     assert run_cli("evolve", "--resume", cut, "--no-progress") == 0
     assert (cut / "stats.jsonl").read_text() == (whole / "stats.jsonl").read_text()
     pc = tmp_path / "pc"
@@ -274,8 +248,7 @@ def test_cli_all_run_stores_its_setting_and_resumes_exactly(tmp_path, capsys, mo
 
 def test_experiment_all_poses_on_some_sets(tmp_path, monkeypatch):
     import numba
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-    import robust_transfer as rt
+    rt = experiment()
     monkeypatch.setenv("NUMBA_NUM_THREADS", str(numba.config.NUMBA_NUM_THREADS))
     canned = {"verdict": "identified", "spec": "latency:latency_s=0.3",
               "effects": [{"name": "latency", "values": {"latency_s": 0.3}, "uncertainty": {"latency_s": 0.05}}],

@@ -5,11 +5,13 @@ import json
 import numpy as np
 import pytest
 
-from gprobot import cli, evolve, robust, tree
+from gprobot import evolve, robust, tree
 from gprobot.config import GPConfig, RobotConfig
 from gprobot.fitness import FitnessResult
 from gprobot.sim.simulator import Simulator
 from gprobot.sim.world import load_world
+
+from _robust_util import run_cli, run_cli_stopped
 
 
 class KeyedFitness:
@@ -147,10 +149,6 @@ def test_robust_validation_uses_the_same_configurations_and_rule():
     np.testing.assert_array_equal(val(progs).raw, np.maximum(*per))
 
 
-def run_cli(*args):
-    return cli.main([str(a) for a in args])
-
-
 VALIDATE_CLI = ("--population", "10", "--generations", "2", "--fitness-cases", "1", "--seed", "5",
                 "--no-progress", "--threads", "1", "--validate", "3", "--validate-candidates", "4")
 
@@ -171,18 +169,8 @@ def test_cli_validate_run_and_resume_is_exact(tmp_path, capsys, monkeypatch, sto
     assert doc["validation_cases"] == 3 and len(doc["candidates"]) <= 5
     assert (whole / "champion.sexpr").read_text().strip() == doc["program"]
 
-    real_run = evolve.run
-
-    def stopping_run(*a, progress=None, **kw):
-        def stop(g, st):
-            progress(g, st)
-            if g == stop_at:
-                raise KeyboardInterrupt
-        return real_run(*a, progress=stop, **kw)
     cut = tmp_path / "cut"
-    monkeypatch.setattr(evolve, "run", stopping_run)
-    assert run_cli("evolve", *VALIDATE_CLI, "--out", cut) == 130
-    monkeypatch.setattr(evolve, "run", real_run)
+    assert run_cli_stopped("evolve", *VALIDATE_CLI, "--out", cut, stop_at=stop_at) == 130
     assert not (cut / "validation.json").exists()
     assert run_cli("evolve", "--resume", cut, "--no-progress") == 0
     for name in ("stats.jsonl", "best.sexpr", "champion.sexpr"):
