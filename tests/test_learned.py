@@ -268,3 +268,31 @@ def test_a_learned_dead_sonar_the_controller_reads_is_adopted_and_closes_the_beh
     lv = lrn["closure_heldout"]
     assert lv["fitness_gap"]["before"] > 0.05 and lv["fitness_gap"]["after"] < 0.2 * lv["fitness_gap"]["before"]
     assert lv["path_distance_m"]["after"] < 0.2 * lv["path_distance_m"]["before"]
+
+
+def test_crosstalk_share_is_read_where_it_shows_and_per_ping_is_not_a_place(tmp_path):
+    """gprobot's cross-talk p = 0.4 (sonar i reports sonar i+1's reading, per ping): the
+    fitted share of the i+1 source, where a reading from i+1 can be told from the own one,
+    is about p in (nearly) every cell - it was diluted in the cells where i+1 mostly reads
+    what i reads -, and per-ping draws are not taken for a property of the place: they repeat
+    from one period to the next because the geometry that lets them show does (6 % of the
+    readings fell in cells flagged persistent, drawn from a field frozen over the place)."""
+    from gprobot.gap import recorder
+    d = tmp_path / "logs"
+    recorder.record(PROGS, fx_mod.parse_spec("crosstalk:p=0.4"), 2, d, seed=9, time_limit_s=60.0)
+    ls = replay.load_logs([d])
+    train, held, _ = diagnosis.split_runs(ls)
+    tables, _ = learn.fit(ls, train, (), parts=("sensing",), pose_sigma=(0.005, 0.005))
+    rows = ls.rows(train)
+    S = replay.predict_sonar(ls, fx_mod.pack(()), rows)
+    fx1 = learn._fx_with(fx_mod.pack(()), tables)
+    cells = np.empty(S.shape, dtype=np.int64)
+    learn._cells(ls.world.arrays, np.ascontiguousarray(ls.poses[rows]), np.ascontiguousarray(S),
+                 kernel.ray_table(ls.bearings, ls.rp, fx_mod.pack(())), ls.rp[kernel.RP_RADIUS],
+                 ls.rp[kernel.RP_MAX_TR], fx1, cells)
+    sens = tables["sensing"].reshape(-1, L.cell_stride(learn.N_QUANTILES))
+    seen = np.abs(np.roll(S, -1, axis=1) - S) > learn.SELF_TOL_M      # sonar i+1 reads otherwise
+    p_next = sens[cells[seen], 2]                  # the i+1 source's probability where it shows
+    assert 0.3 < p_next.mean() < 0.5
+    assert np.mean(p_next < 0.2) < 0.03           # diluted cells: few (were 6.5 % of these readings)
+    assert np.mean(sens[cells, -1] > 0.5) < 0.02   # readings from a frozen field: few (were 6 %)

@@ -44,6 +44,8 @@ ABS_FROM_M = 0.30
 MIN_CELL = 40                 # samples a cell needs before it stands on its own (else backs off)
 MIN_MOTION_CELL = 100
 PERSIST_RATIO = 3.0           # a source that repeats this many times more often than chance follows the place
+MIN_BREAKS = 5                # periods' worth of prior on each persistence rate (the cell's share)
+MIN_SEEN = 10                 # readings where a source can be seen before its share is taken there
 MOTION_Z = 3.0                # a cell's mean residual motion is kept when |mean| > z * its s.e.
 #: closed-loop re-runs of each held-out case under the learned effect (noise seeds seed..seed+K-1):
 #: the behaviour levels compare their mean with the log (closure's, one number for both)
@@ -178,6 +180,19 @@ def _sources(Lg: np.ndarray, S: np.ndarray, maxr: float) -> tuple[np.ndarray, np
     return mode, resid
 
 
+def _distinguishable(S: np.ndarray) -> np.ndarray:
+    """(n, sonars, N_MODES): whether a reading from each source would be told apart from the
+    sonar's own (:func:`_sources` gives a neighbour only beyond SELF_TOL_M of the own reading;
+    absolute values and jumps always count).  A source's share is its share where it can be
+    seen: cross-talk from a neighbour that reads what the sonar reads is there but invisible."""
+    ns = S.shape[1]
+    idx = np.arange(ns)
+    D = np.ones(S.shape + (L.N_MODES,), dtype=bool)
+    for m, o in enumerate(L.MODE_OFFSETS[1:], start=1):
+        D[:, :, m] = np.abs(S[:, (idx + o) % ns] - S) > SELF_TOL_M
+    return D
+
+
 def _iqr(key: np.ndarray, val: np.ndarray, n_keys: int) -> tuple[np.ndarray, np.ndarray]:
     cnt, q = _group_quantiles(key, val, n_keys, 4)           # levels 1/8, 3/8, 5/8, 7/8
     return cnt, q[:, 3] - q[:, 0]
@@ -210,6 +225,7 @@ def fit_sensing(ls: replay.LogSet, rows: np.ndarray, base_fx: np.ndarray, tables
     _cells(ls.world.arrays, np.ascontiguousarray(ls.poses[rows]), np.ascontiguousarray(S), rays,
            ls.rp[kernel.RP_RADIUS], ls.rp[kernel.RP_MAX_TR], fx, cells)
     mode, resid = _sources(Lg, S, maxr)
+    seen = _distinguishable(S).reshape(-1, L.N_MODES)      # per flat reading and source
     null = pose_sigma[0] > 0.0 or pose_sigma[1] > 0.0
     pose_spread = None
     if null:
@@ -247,6 +263,7 @@ def fit_sensing(ls: replay.LogSet, rows: np.ndarray, base_fx: np.ndarray, tables
     same = np.zeros(len(rows), dtype=bool)
     same[1:] = (ls.log_of[rows][1:] == ls.log_of[rows][:-1]) & (rows[1:] == rows[:-1] + 1)
     prev_ok = np.repeat(same, ns)
+    prev2_ok = prev_ok & np.roll(prev_ok, ns)
     nq = tables["n_quantiles"]
     out = np.zeros((sizes[0], L.cell_stride(nq)))
     chosen = np.full(sizes[0], -1)
@@ -274,16 +291,33 @@ def fit_sensing(ls: replay.LogSet, rows: np.ndarray, base_fx: np.ndarray, tables
         _, iqr_p = _iqr(key[own], (res_flat if pose_spread is None else pose_spread)[own], nk)
         stuck = (iqr_L < 0.5 * iqr_S) & (iqr_S > 2.0 * iqr_p)
         m_lev[own & stuck[key]] = L.MODE_ABS
-        pm = np.bincount(key * L.N_MODES + m_lev, minlength=nk * L.N_MODES).reshape(nk, L.N_MODES)
-        probs_lev = pm / np.maximum(cnt, 1)[:, None]
+        # a source's share where it can be seen (:func:`_distinguishable`): a neighbour whose
+        # reading is the sonar's own hides its echoes among the own ones, and the share over
+        # all readings would dilute it where it does show (gprobot's cross-talk p = 0.4: 0.18 of
+        # all readings, 0.36 of those where it shows); too few readings where it can be seen:
+        # the share over all readings
+        n_seen = np.bincount(np.repeat(key, L.N_MODES) * L.N_MODES + np.tile(np.arange(L.N_MODES), len(key)),
+                             weights=seen.ravel(), minlength=nk * L.N_MODES).reshape(nk, L.N_MODES)
+        ar = np.arange(len(m_lev))
+        use_seen = n_seen >= MIN_SEEN
+        div = np.where(use_seen, n_seen, np.maximum(cnt, 1)[:, None])
+
+        def share(m):
+            """Per cell and source: the readings from it, among those where it can be seen."""
+            c_all = np.bincount(key * L.N_MODES + m, minlength=nk * L.N_MODES).reshape(nk, L.N_MODES)
+            c_seen = np.bincount(key * L.N_MODES + m, weights=seen[ar, m],
+                                 minlength=nk * L.N_MODES).reshape(nk, L.N_MODES)
+            return np.where(use_seen, c_seen, c_all) / div
+        probs_lev = share(m_lev)
         if null:
             mn = mode_n.ravel()
-            pn = np.bincount(key * L.N_MODES + mn, minlength=nk * L.N_MODES).reshape(nk, L.N_MODES)
-            pn = pn / np.maximum(cnt, 1)[:, None]
+            pn = share(mn)
             pn[:, L.MODE_JUMP] = pn[:, L.MODE_ABS] * jump_cell            # the null's far readings, split alike
             pn[:, L.MODE_ABS] *= ~jump_cell
-            other = np.maximum(probs_lev[:, 1:] - pn[:, 1:], 0.0)
-            probs_lev = np.concatenate([1.0 - other.sum(axis=1, keepdims=True), other], axis=1)
+            probs_lev = np.concatenate([probs_lev[:, :1], np.maximum(probs_lev[:, 1:] - pn[:, 1:], 0.0)], axis=1)
+        other = probs_lev[:, 1:]
+        other = other / np.maximum(other.sum(axis=1, keepdims=True), 1.0)      # shares of seen sources may sum > 1
+        probs_lev = np.concatenate([1.0 - other.sum(axis=1, keepdims=True), other], axis=1)
         near = m_lev < L.MODE_ABS
         _, qr = _group_quantiles(key[near], res_flat[near], nk, nq)
         med = 0.5 * (qr[:, nq // 2 - 1] + qr[:, nq // 2])
@@ -293,15 +327,29 @@ def fit_sensing(ls: replay.LogSet, rows: np.ndarray, base_fx: np.ndarray, tables
         qa[na == 0] = maxr
         jm = m_lev == L.MODE_JUMP
         _, qj = _group_quantiles(key[jm], res_flat[jm], nk, nq)
-        # persistence: a source other than the own reading that comes back at the next
-        # period far more often than independent draws would (a place, not a ping)
-        pair = prev_ok & (key == np.roll(key, n_sonar_shift))
-        m_prev = np.roll(m_lev, n_sonar_shift)
-        hit = pair & (m_lev == m_prev) & (m_lev != 0)
+        # persistence: a source other than the own reading that, seen at one period, comes back
+        # at the next far more often than after a period without it (a place, not a ping).
+        # Both rates are taken where the source can be seen at those periods, and the second
+        # right after it was seen (two periods back): independent draws in a slowly changing
+        # geometry come back at the same rate either way, and a source that shows only where
+        # the geometry lets it (cross-talk from a neighbour that reads otherwise) repeats
+        # because the geometry does, not the place.
+        key_p, key_p2 = np.roll(key, n_sonar_shift), np.roll(key, 2 * n_sonar_shift)
+        m_prev, m_prev2 = np.roll(m_lev, n_sonar_shift), np.roll(m_lev, 2 * n_sonar_shift)
+        seen_p = np.roll(seen, n_sonar_shift, axis=0)
+        pair = prev_ok & (key == key_p)
         npair = np.bincount(key[pair], minlength=nk)
-        stay = np.bincount(key[hit], minlength=nk) / np.maximum(npair, 1)
-        indep = (probs_lev[:, 1:] ** 2).sum(axis=1)
-        persistent = (npair >= MIN_CELL) & (stay > PERSIST_RATIO * indep) & (probs_lev[:, 1:].sum(axis=1) > 0.01)
+        st = pair & (m_prev != 0) & seen[ar, m_prev]
+        # (each rate shrunk towards the cell's share of those sources by MIN_BREAKS periods'
+        # worth: a persistent source breaks rarely, so its second rate rests on few periods)
+        p_other = probs_lev[:, 1:].sum(axis=1)
+        n_st = np.bincount(key[st], minlength=nk)
+        stay = (np.bincount(key[st & (m_lev == m_prev)], minlength=nk) + MIN_BREAKS * p_other) / (n_st + MIN_BREAKS)
+        br = pair & prev2_ok & (key_p == key_p2) & (m_prev2 != 0) & (m_prev != m_prev2) \
+            & seen[ar, m_prev2] & seen_p[ar, m_prev2]
+        n_br = np.bincount(key[br], minlength=nk)
+        back = (np.bincount(key[br & (m_lev == m_prev2)], minlength=nk) + MIN_BREAKS * p_other) / (n_br + MIN_BREAKS)
+        persistent = (npair >= MIN_CELL) & (stay > PERSIST_RATIO * back) & (p_other > 0.01)
         take = (chosen < 0) & ((cnt[full_keys[lev]] >= MIN_CELL) | (lev == n_levels - 1))
         if lev == 3:
             take &= odd_sonar[fi]
@@ -316,7 +364,10 @@ def fit_sensing(ls: replay.LogSet, rows: np.ndarray, base_fx: np.ndarray, tables
         out[take, -1] = persistent[g]
         chosen[take] = lev
     names = ("self", "sonar-1", "sonar+1", "sonar-2", "sonar+2", "far")
+    sv = seen.reshape(-1, L.N_MODES)
     info = {"samples": int(len(c)), "source_share": {name: float((m_flat == q).mean()) for q, name in enumerate(names)},
+            "source_share_where_seen": {name: float(((m_flat == q) & sv[:, q]).sum() / max(sv[:, q].sum(), 1))
+                                        for q, name in enumerate(names)},
             "cells": int(sizes[0]), "cells_by_level": {name: int((chosen == q).sum()) for q, name in
                                                         enumerate(("sonar,range,incidence,neighbours",
                                                                    "sonar,range,neighbours", "sonar,range",
