@@ -39,7 +39,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from gprobot.gap import diagnosis, recorder, replay, truth  # noqa: E402  (the scorer may read the truth)
+from gprobot.gap import closure, diagnosis, learn, recorder, replay, truth  # noqa: E402  (the scorer may read the truth)
 from gprobot.sim import effects as fx  # noqa: E402
 
 from gap_blind_validation import PROGS  # noqa: E402  (the blind validation's four controllers)
@@ -104,6 +104,41 @@ def reality_floor(logs: Path, replicate: Path, heldout: list) -> dict:
             "path_distance_m": float(np.mean(path))}
 
 
+#: realisations of each case's pseudo-reality for the expected gap (the logged one and R - 1
+#: redrawn; choice: 5, as the model's draws, closure.BEHAVIOUR_SEEDS)
+REALISATIONS = 5
+
+
+def realisations(paths: list, heldout: list) -> dict:
+    """Survival (s) and raw fitness of the held-out runs in each realisation of the reality:
+    (R, held-out runs) arrays, row 0 the logged realisation."""
+    f0 = fx.pack(())
+    surv, raw = [], []
+    for p in paths:
+        ls = replay.load_logs([p])
+        b = replay.behaviour(ls, f0, [ls.names.index(n) for n in heldout])
+        surv.append(b.log_survival_s.tolist())
+        raw.append(b.log_raw.tolist())
+    return {"survival_s": surv, "raw_fitness": raw}
+
+
+def model_draws(logs: Path, heldout: list, doc: dict, learned_file: Path | None, seed: int) -> dict:
+    """Each simulator's draws of the held-out runs, as the diagnosis predicts them (nominal:
+    one deterministic re-run; the library's correction and the learned effect: the mean over
+    closure.BEHAVIOUR_SEEDS draws where they draw): (draws, held-out runs) arrays."""
+    ls = replay.load_logs([logs])
+    js = [ls.names.index(n) for n in heldout]
+    sims = {"nominal": (replay.behaviour(ls, fx.pack(()), js, seed=seed),),
+            "library": closure.predicted_behaviour(ls, fx.pack(fx.parse_spec(doc["closure"]["effects"] or "none")),
+                                                   js, seed)[1]}
+    lrn = doc.get("learned") or {}
+    if learned_file is not None and lrn.get("used"):
+        used = tuple(fx.parse_spec(lrn.get("base") or "none")) + (fx.Learned(file=str(learned_file)),)
+        sims["learned"] = learn.mean_behaviour(ls, fx.pack(used), js, seed)[1]
+    return {k: {"survival_s": [b.sim_survival_s.tolist() for b in bs], "raw_fitness": [b.sim_raw.tolist() for b in bs]}
+            for k, bs in sims.items()}
+
+
 def case_task(t: dict) -> dict:
     """Record, diagnose (with the learned fallback) and score one case; the learned file
     travels back inside the result (base64), so workers need no shared file system."""
@@ -120,7 +155,15 @@ def case_task(t: dict) -> dict:
         _generate(t, rep, tmp / "replicate.truth.json", t["runs"], t["time_limit_s"], t["seed"],
                   noise_seed=t["seed"] + REPLICATE_NOISE_OFFSET)
         floor = reality_floor(logs, rep, doc["closure"]["heldout_logs"])
+        reps = [logs, rep]
+        for k in range(2, t.get("realisations", REALISATIONS)):
+            reps.append(tmp / f"replicate{k}")
+            _generate(t, reps[-1], tmp / f"replicate{k}.truth.json", t["runs"], t["time_limit_s"], t["seed"],
+                      noise_seed=t["seed"] + k * REPLICATE_NOISE_OFFSET)
+        held = doc["closure"]["heldout_logs"]
         lrn = doc.get("learned") or {"used": False}
+        expected = {"reality": realisations(reps, held),
+                    "models": model_draws(logs, held, doc, Path(lrn["file"]) if lrn.get("file") else None, t["seed"])}
         blob = None
         if lrn.get("used") and lrn.get("file"):
             blob = base64.b64encode(Path(lrn["file"]).read_bytes()).decode()
@@ -130,7 +173,7 @@ def case_task(t: dict) -> dict:
          "named": [e["name"] for e in doc["effects"]], "library_spec": doc["spec"],
          "parts": {k: v["status"] for k, v in doc["parts"].items()},
          "library_closure": doc["closure"]["levels"], "learned": lrn, "learned_npz_b64": blob,
-         "diagnosis_s": dt, "steps": doc["logs"]["steps"], "reality_floor": floor}
+         "diagnosis_s": dt, "steps": doc["logs"]["steps"], "reality_floor": floor, "expected": expected}
     return json.loads(json.dumps(r, default=float))
 
 
@@ -186,6 +229,53 @@ def transfer_task(t: dict) -> dict:
             "test_survival_s": surv, "survived": int(sum(s >= T - 0.05 for s in surv))}
 
 
+#: the behaviour levels of the expected gap: survival (s) and raw fitness
+EXPECTED_LEVELS = (("survival_gap_s", "survival_s"), ("fitness_gap", "raw_fitness"))
+
+
+def expected_case(r: dict, adopted: bool) -> dict | None:
+    """One case's single-realisation and expected gaps (closure.single_gap, expected_gap) for
+    the nominal simulator, the library's correction, the learned effect and the adopted
+    correction (learned where the diagnosis adopted it, else the library's), with the
+    reality's own spread (closure.reality_spread) and the expected gap's floor."""
+    e = r.get("expected")
+    if not e:
+        return None
+    models = dict(e["models"])
+    models["corrected"] = models["learned"] if adopted and "learned" in models else models["library"]
+    out = {"realisations": len(e["reality"]["survival_s"])}
+    for level, key in EXPECTED_LEVELS:
+        real = np.asarray(e["reality"][key])
+        spread = closure.reality_spread(real)
+        row = {"reality_spread": spread,
+               "expected_floor": closure.expected_floor(spread, len(real), closure.BEHAVIOUR_SEEDS)}
+        for name, m in models.items():
+            d = np.asarray(m[key])
+            row[name] = {"single": closure.single_gap(d, real), "expected": closure.expected_gap(d, real)}
+        out[level] = row
+    return out
+
+
+def pooled_expected(rows: list[dict]) -> dict:
+    """Sums over the cases of the single and expected gaps, nominal and corrected, their
+    closure, the share of the single gap that is the reality's own spread, and issue 9's
+    "% of what can be closed" for both measures."""
+    out = {}
+    for level, _ in EXPECTED_LEVELS:
+        rs = [c[level] for c in rows]
+        sm = {w: {m: float(sum(c[w][m] for c in rs)) for m in ("single", "expected")} for w in ("nominal", "corrected")}
+        spread = float(sum(c["reality_spread"] for c in rs))
+        floor = float(sum(c["expected_floor"] for c in rs))
+        nom, cor = sm["nominal"], sm["corrected"]
+        out[level] = {"sums": sm, "reality_spread_sum": spread, "expected_floor_sum": floor,
+                      "single_closed": closure._reduction(nom["single"], cor["single"]),
+                      "expected_closed": closure._reduction(nom["expected"], cor["expected"]),
+                      "spread_share_of_single_gap": None if nom["single"] <= 1e-12 else spread / nom["single"],
+                      "single_closed_of_closable": closure.closable_closed(nom["single"], cor["single"], spread),
+                      "expected_closed_of_closable": closure.closable_closed(nom["expected"], cor["expected"], floor)}
+    return out
+
+
 def score(results: list[dict], transfers: list[dict]) -> dict:
     def red(lv, key):
         v = lv.get(key) or {}
@@ -219,6 +309,7 @@ def score(results: list[dict], transfers: list[dict]) -> dict:
             draws = (lrn.get("behaviour_heldout") or {}).get("after_mean_over_draws") or {}
             row["learned_draw_spread_survival_s"] = draws.get("draw_spread_survival_s")
             row["base"] = lrn.get("base")
+        row["expected"] = expected_case(r, row["learned_used"])
         out["cases"].append(row)
     outside = [c for c in out["cases"] if c["kind"] == "outside"]
     used = [c for c in outside if c["learned_fitted"]]
@@ -252,6 +343,9 @@ def score(results: list[dict], transfers: list[dict]) -> dict:
         return {"before_sum": b, "after_sum": a, "floor_sum": f,
                 "reducible_closed": None if b - f <= 1e-12 else (b - a) / (b - f)}
     out["pooled_reducible_gap_closed_learned"] = {k: pooled_reducible(k) for k in ("survival_gap_s", "fitness_gap")}
+    # the expected gap (many realisations of the reality) beside the single-realisation one
+    with_e = [c["expected"] for c in used if c.get("expected")]
+    out["pooled_expected_learned"] = pooled_expected(with_e) if with_e else None
     material = [c for c in used if (c["before"]["survival_gap_s"] or 0.0) > 1.0]
     out["cases_with_survival_gap_over_1s"] = len(material)
 
@@ -299,7 +393,11 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="CI smoke: 3 cases, short runs (*_quick files)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--time-limit", type=float, default=None, help="seconds per logged run (default 120; quick 40)")
-    ap.add_argument("--runs", type=int, default=2, help="runs per controller and case (4 controllers)")
+    ap.add_argument("--runs", "--log-runs", type=int, default=2,
+                    help="runs per controller and case (4 controllers; more runs, more held-out logs)")
+    ap.add_argument("--realisations", type=int, default=REALISATIONS,
+                    help="realisations of each pseudo-reality for the expected gap, the logged one included "
+                         f"(default {REALISATIONS}; at least 2)")
     ap.add_argument("--population", type=int, default=None, help="transfer GP population (default 30; quick 10)")
     ap.add_argument("--generations", type=int, default=None, help="transfer GP generations (default 8; quick 2)")
     ap.add_argument("--transfer-seeds", type=int, default=None, help="GP runs per simulator (default 2; quick 1)")
@@ -312,6 +410,8 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.workers is not None and a.workers < 1:
         ap.error(f"--workers must be at least 1, got {a.workers}")
+    if a.realisations < 2:
+        ap.error(f"--realisations must be at least 2, got {a.realisations}")
     from gprobot import runner
     q = a.quick
     T = a.time_limit or (40.0 if q else 120.0)
@@ -322,7 +422,8 @@ def main(argv=None) -> int:
     scheduler = a.scheduler or (runner.INLINE if a.workers == 1 else None)
     t0 = time.perf_counter()
     cs = cases(q)
-    tasks = [{**c, "case": i, "seed": a.seed * 1000 + i, "runs": a.runs, "time_limit_s": T} for i, c in enumerate(cs)]
+    tasks = [{**c, "case": i, "seed": a.seed * 1000 + i, "runs": a.runs, "time_limit_s": T,
+              "realisations": a.realisations} for i, c in enumerate(cs)]
     results = runner.run_tasks(case_task, tasks, cache=cache / "cases", desc="learned validation cases", unit="case",
                                scheduler=scheduler, workers=a.workers, threads=1)
     transfers = []
@@ -344,6 +445,7 @@ def main(argv=None) -> int:
                                      unit="run", scheduler=scheduler, workers=a.workers, threads=1)
     sc = score(results, transfers)
     sc["settings"] = {"quick": q, "seed": a.seed, "time_limit_s": T, "runs_per_controller": a.runs,
+                      "realisations": a.realisations,
                       "controllers": PROGS, "transfer": None if a.no_transfer else
                       {"population": a.population or (10 if q else 30), "generations": a.generations or (2 if q else 8),
                        "seeds": a.transfer_seeds or (1 if q else 2), "test_runs": 10}}
@@ -354,7 +456,16 @@ def main(argv=None) -> int:
     for c in sc["cases"]:
         print(c["generator"], c["kind"], c["spec"], c["verdict"], "learned" if c["learned_used"] else "library",
               json.dumps(c.get("learned", c["library"])))
+    for c in sc["cases"]:
+        e = c.get("expected")
+        if e:
+            print(f"  case {c['case']} {c['generator']} {c['spec']}: " + "; ".join(
+                f"{lv} single {e[lv]['nominal']['single']:.3g} -> {e[lv]['corrected']['single']:.3g}, "
+                f"expected {e[lv]['nominal']['expected']:.3g} -> {e[lv]['corrected']['expected']:.3g} "
+                f"(spread {e[lv]['reality_spread']:.3g}, floor {e[lv]['expected_floor']:.3g})"
+                for lv, _ in EXPECTED_LEVELS))
     for k in ("outside_n", "outside_learned_used", "pooled_gap_closed_learned", "pooled_reducible_gap_closed_learned",
+              "pooled_expected_learned",
               "median_closed_material",
               "learned_over_identified_library", "r2_median_heldout"):
         print(f"{k}: {json.dumps(sc.get(k))}")

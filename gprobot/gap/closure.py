@@ -177,3 +177,50 @@ def transfer(world, reality: Sequence[fx_mod.Effect], corrected: Sequence[fx_mod
                       "mean_survival_s": float(np.mean([np.mean(r["test_survival_s"]) for r in runs]))}
     out["test_runs"] = test_runs
     return out
+
+
+# --- the expected behavioural gap: many realisations of a random reality --------------
+# One held-out log is ONE realisation of a random reality; a stochastic model's prediction is
+# its mean over draws.  Scored against the reality's mean over R realisations of the same runs
+# (same controllers and start poses, every random draw redrawn), the gap measures the model,
+# not the luck of one realisation.  The arrays are (draws or realisations) x (held-out runs);
+# row 0 of ``reality`` is the logged realisation itself.
+
+def expected_gap(model_draws, reality) -> float:
+    """The expected behavioural gap: |model's mean over its draws - the reality's mean over
+    its realisations|, averaged over the held-out runs."""
+    m, r = np.atleast_2d(np.asarray(model_draws, float)), np.atleast_2d(np.asarray(reality, float))
+    return float(np.abs(m.mean(axis=0) - r.mean(axis=0)).mean())
+
+
+def single_gap(model_draws, reality) -> float:
+    """The single-realisation gap (the closure's own): the model's mean against the logged
+    realisation (``reality[0]``), averaged over the held-out runs."""
+    m, r = np.atleast_2d(np.asarray(model_draws, float)), np.atleast_2d(np.asarray(reality, float))
+    return float(np.abs(m.mean(axis=0) - r[0]).mean())
+
+
+def reality_spread(reality) -> float:
+    """The reality's own spread, in the single-realisation gap's terms (issue 9's "the
+    reality against its own logs", ``experiments/closure_spread.py``): mean |realisation r -
+    the logged one| over the redrawn realisations r >= 1 and the runs.  A perfect model's
+    single-realisation gap is this on average; with two realisations it is the validation's
+    "reality floor"."""
+    r = np.atleast_2d(np.asarray(reality, float))
+    if len(r) < 2:
+        raise ValueError("reality_spread needs the logged realisation and at least one more")
+    return float(np.abs(r[1:] - r[0]).mean())
+
+
+def expected_floor(spread: float, realisations: int, draws: int) -> float:
+    """What a perfect model's expected gap still is (about): two independent means, of
+    ``realisations`` and of ``draws`` samples, differ by ``spread`` x sqrt((1/R + 1/D) / 2)
+    on average (the spread is E|X - X'|; the normal approximation, exact for Gaussian
+    outcomes, a guide for survival, which is capped at the time limit)."""
+    return float(spread * np.sqrt((1.0 / realisations + 1.0 / draws) / 2.0))
+
+
+def closable_closed(before: float, after: float, floor: float) -> float | None:
+    """Issue 9's "% of what can be closed": (before - after) / (before - floor), None when
+    the floor leaves nothing to close (before - floor <= 1e-12)."""
+    return None if before - floor <= 1e-12 else float((before - after) / (before - floor))
