@@ -46,6 +46,8 @@ MIN_MOTION_CELL = 100
 PERSIST_RATIO = 3.0           # a source that repeats this many times more often than chance follows the place
 MIN_BREAKS = 5                # periods' worth of prior on each persistence rate (the cell's share)
 MIN_SEEN = 10                 # readings where a source can be seen before its share is taken there
+POINT_MARGIN_SE = 2.0         # point readings replace draws only when better by this many s.e. of the draws' gaps
+EFFICIENCY_MIN = 0.5          # a neighbour's share is divided by at most 1 / this for echoes the pose noise hides
 MOTION_Z = 3.0                # a cell's mean residual motion is kept when |mean| > z * its s.e.
 #: closed-loop re-runs of each held-out case under the learned effect (noise seeds seed..seed+K-1):
 #: the behaviour levels compare their mean with the log (closure's, one number for both)
@@ -233,6 +235,12 @@ def fit_sensing(ls: replay.LogSet, rows: np.ndarray, base_fx: np.ndarray, tables
         P = ls.poses[rows] + rng.normal(size=(len(rows), 3)) * np.array([pose_sigma[0], pose_sigma[0], pose_sigma[1]])
         S_null = replay.predict_sonar_at(ls, base_fx, rows, P)
         mode_n, _ = _sources(S, S_null, maxr)
+        # ... and how often a neighbour's echo is still told as that neighbour's under the pose
+        # noise (a reading of neighbour i+o at the pose, against the simulator at the noisy pose)
+        seen_n = _distinguishable(S_null).reshape(-1, L.N_MODES)
+        idx = np.arange(ns)
+        heard_n = [(_sources(S[:, (idx + o) % ns], S_null, maxr)[0].ravel() == m) & seen_n[:, m]
+                   for m, o in enumerate(L.MODE_OFFSETS[1:], start=1)]
         pose_spread = (S_null - S).ravel()        # what the pose noise alone does to a reading
     # back off from (sonar, range, incidence, neighbours) to (sonar, range, neighbours), (sonar, range),
     # then over all sonars (range, incidence, neighbours), (range): never across range bins, since
@@ -315,6 +323,13 @@ def fit_sensing(ls: replay.LogSet, rows: np.ndarray, base_fx: np.ndarray, tables
             pn[:, L.MODE_JUMP] = pn[:, L.MODE_ABS] * jump_cell            # the null's far readings, split alike
             pn[:, L.MODE_ABS] *= ~jump_cell
             probs_lev = np.concatenate([probs_lev[:, :1], np.maximum(probs_lev[:, 1:] - pn[:, 1:], 0.0)], axis=1)
+            # a neighbour's share over the share of its echoes the pose noise leaves recognisable
+            # (at least EFFICIENCY_MIN: a cell where the noise hides most echoes says little)
+            for m in range(1, len(L.MODE_OFFSETS)):
+                n_m = np.bincount(key[seen_n[:, m]], minlength=nk)
+                h_m = np.bincount(key[heard_n[m - 1]], minlength=nk)
+                eff = np.where(n_m >= MIN_SEEN, h_m / np.maximum(n_m, 1), 1.0)
+                probs_lev[:, m] /= np.clip(eff, EFFICIENCY_MIN, 1.0)
         other = probs_lev[:, 1:]
         other = other / np.maximum(other.sum(axis=1, keepdims=True), 1.0)      # shares of seen sources may sum > 1
         probs_lev = np.concatenate([1.0 - other.sum(axis=1, keepdims=True), other], axis=1)
@@ -567,18 +582,30 @@ def _choose_readings(ls: replay.LogSet, train: Sequence[int], base: Sequence[fx_
                      fitness: str, seed: int) -> tuple[int, dict]:
     """``(point_readings, info)``: draws (0) or point readings (1), by the training runs'
     behavioural gap (:func:`closure.behaviour_gap_m`, mean over draws); the base
-    simulator's gap beside them says whether either helps the behaviour at all."""
+    simulator's gap beside them says whether either helps the behaviour at all.
+
+    The draws are the model as fitted (a distribution); point readings simplify it and are
+    kept only where they are better by more than POINT_MARGIN_SE standard errors of the
+    draws' own gaps: with a handful of training runs, each one realisation of the reality,
+    a deterministic variant can match those realisations by luck (gprobot cross-talk 0.4:
+    point 0.059 m against draws 0.085 m, and the point variant then survived every
+    held-out draw that the reality survives in a third)."""
     v = ls.robot.speed_mps
     fb = fx_mod.pack(tuple(base))
     gap = {"base": closure.behaviour_gap_m(mean_behaviour(ls, fb, train, seed, fitness)[0], v)}
+    se = 0.0
     for name, point in (("draws", 0), ("point", 1)):
         if tables.get("sensing") is None and point:
             continue                    # no sensing tables: the two are the same
         fx1 = _fx_with(fb, {**tables, "point_readings": point})
-        gap[name] = closure.behaviour_gap_m(mean_behaviour(ls, fx1, train, seed, fitness)[0], v)
-    point = int(gap.get("point", np.inf) < gap["draws"])
+        mean, draws = mean_behaviour(ls, fx1, train, seed, fitness)
+        gap[name] = closure.behaviour_gap_m(mean, v)
+        if not point:
+            g = [closure.behaviour_gap_m(b, v) for b in draws]
+            se = float(np.std(g, ddof=1) / math.sqrt(len(g))) if len(g) > 1 else 0.0
+    point = int(gap.get("point", np.inf) < gap["draws"] - POINT_MARGIN_SE * se)
     chosen = "point" if point else "draws"
-    return point, {"chosen": chosen, "training_behaviour_gap_m": gap,
+    return point, {"chosen": chosen, "training_behaviour_gap_m": gap, "draws_gap_se_m": se,
                    "helps_training_behaviour": bool(gap[chosen] < gap["base"])}
 
 
