@@ -295,6 +295,6 @@ def test_crosstalk_share_is_read_where_it_shows_and_per_ping_is_not_a_place(tmp_
     sens = tables["sensing"].reshape(-1, L.cell_stride(learn.N_QUANTILES))
     seen = np.abs(np.roll(S, -1, axis=1) - S) > learn.SELF_TOL_M      # sonar i+1 reads otherwise
     p_next = sens[cells[seen], 2]                  # the i+1 source's probability where it shows
-    assert 0.3 < p_next.mean() < 0.5
+    assert 0.37 < p_next.mean() < 0.45              # p = 0.4 (0.34 diluted; 0.36 without the pose noise's losses)
     assert np.mean(p_next < 0.2) < 0.03           # diluted cells: few (were 6.5 % of these readings)
     assert np.mean(sens[cells, -1] > 0.5) < 0.02   # readings from a frozen field: few (were 6 %)
