@@ -122,19 +122,21 @@ def realisations(paths: list, heldout: list) -> dict:
     return {"survival_s": surv, "raw_fitness": raw}
 
 
-def model_draws(logs: Path, heldout: list, doc: dict, learned_file: Path | None, seed: int) -> dict:
+def model_draws(logs: Path, heldout: list, doc: dict, learned_file: Path | None, seed: int,
+                draws: int = closure.BEHAVIOUR_SEEDS) -> dict:
     """Each simulator's draws of the held-out runs, as the diagnosis predicts them (nominal:
     one deterministic re-run; the library's correction and the learned effect: the mean over
-    closure.BEHAVIOUR_SEEDS draws where they draw): (draws, held-out runs) arrays."""
+    ``draws`` draws where they draw, the diagnosis's closure.BEHAVIOUR_SEEDS by default):
+    (draws, held-out runs) arrays."""
     ls = replay.load_logs([logs])
     js = [ls.names.index(n) for n in heldout]
     sims = {"nominal": (replay.behaviour(ls, fx.pack(()), js, seed=seed),),
             "library": closure.predicted_behaviour(ls, fx.pack(fx.parse_spec(doc["closure"]["effects"] or "none")),
-                                                   js, seed)[1]}
+                                                   js, seed, draws=draws)[1]}
     lrn = doc.get("learned") or {}
     if learned_file is not None and lrn.get("used"):
         used = tuple(fx.parse_spec(lrn.get("base") or "none")) + (fx.Learned(file=str(learned_file)),)
-        sims["learned"] = learn.mean_behaviour(ls, fx.pack(used), js, seed)[1]
+        sims["learned"] = learn.mean_behaviour(ls, fx.pack(used), js, seed, draws=draws)[1]
     return {k: {"survival_s": [b.sim_survival_s.tolist() for b in bs], "raw_fitness": [b.sim_raw.tolist() for b in bs]}
             for k, bs in sims.items()}
 
@@ -162,8 +164,9 @@ def case_task(t: dict) -> dict:
                       noise_seed=t["seed"] + k * REPLICATE_NOISE_OFFSET)
         held = doc["closure"]["heldout_logs"]
         lrn = doc.get("learned") or {"used": False}
-        expected = {"reality": realisations(reps, held),
-                    "models": model_draws(logs, held, doc, Path(lrn["file"]) if lrn.get("file") else None, t["seed"])}
+        expected = {"reality": realisations(reps, held), "draws": t.get("model_draws", closure.BEHAVIOUR_SEEDS),
+                    "models": model_draws(logs, held, doc, Path(lrn["file"]) if lrn.get("file") else None, t["seed"],
+                                          t.get("model_draws", closure.BEHAVIOUR_SEEDS))}
         blob = None
         if lrn.get("used") and lrn.get("file"):
             blob = base64.b64encode(Path(lrn["file"]).read_bytes()).decode()
@@ -248,7 +251,7 @@ def expected_case(r: dict, adopted: bool) -> dict | None:
         real = np.asarray(e["reality"][key])
         spread = closure.reality_spread(real)
         row = {"reality_spread": spread,
-               "expected_floor": closure.expected_floor(spread, len(real), closure.BEHAVIOUR_SEEDS)}
+               "expected_floor": closure.expected_floor(spread, len(real), e.get("draws", closure.BEHAVIOUR_SEEDS))}
         for name, m in models.items():
             d = np.asarray(m[key])
             row[name] = {"single": closure.single_gap(d, real), "expected": closure.expected_gap(d, real)}
@@ -398,6 +401,9 @@ def main(argv=None) -> int:
     ap.add_argument("--realisations", type=int, default=REALISATIONS,
                     help="realisations of each pseudo-reality for the expected gap, the logged one included "
                          f"(default {REALISATIONS}; at least 2)")
+    ap.add_argument("--model-draws", type=int, default=None,
+                    help="draws of each stochastic simulator for the expected gap (default the diagnosis's "
+                         f"{closure.BEHAVIOUR_SEEDS}; the single-realisation gap is then of these draws' mean)")
     ap.add_argument("--population", type=int, default=None, help="transfer GP population (default 30; quick 10)")
     ap.add_argument("--generations", type=int, default=None, help="transfer GP generations (default 8; quick 2)")
     ap.add_argument("--transfer-seeds", type=int, default=None, help="GP runs per simulator (default 2; quick 1)")
@@ -412,6 +418,8 @@ def main(argv=None) -> int:
         ap.error(f"--workers must be at least 1, got {a.workers}")
     if a.realisations < 2:
         ap.error(f"--realisations must be at least 2, got {a.realisations}")
+    if a.model_draws is not None and a.model_draws < 1:
+        ap.error(f"--model-draws must be at least 1, got {a.model_draws}")
     from gprobot import runner
     q = a.quick
     T = a.time_limit or (40.0 if q else 120.0)
@@ -423,7 +431,8 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     cs = cases(q)
     tasks = [{**c, "case": i, "seed": a.seed * 1000 + i, "runs": a.runs, "time_limit_s": T,
-              "realisations": a.realisations} for i, c in enumerate(cs)]
+              "realisations": a.realisations, **({"model_draws": a.model_draws} if a.model_draws else {})}
+             for i, c in enumerate(cs)]
     results = runner.run_tasks(case_task, tasks, cache=cache / "cases", desc="learned validation cases", unit="case",
                                scheduler=scheduler, workers=a.workers, threads=1)
     transfers = []
@@ -445,7 +454,7 @@ def main(argv=None) -> int:
                                      unit="run", scheduler=scheduler, workers=a.workers, threads=1)
     sc = score(results, transfers)
     sc["settings"] = {"quick": q, "seed": a.seed, "time_limit_s": T, "runs_per_controller": a.runs,
-                      "realisations": a.realisations,
+                      "realisations": a.realisations, "model_draws": a.model_draws or closure.BEHAVIOUR_SEEDS,
                       "controllers": PROGS, "transfer": None if a.no_transfer else
                       {"population": a.population or (10 if q else 30), "generations": a.generations or (2 if q else 8),
                        "seeds": a.transfer_seeds or (1 if q else 2), "test_runs": 10}}

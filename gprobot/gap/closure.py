@@ -51,12 +51,12 @@ def stochastic(fx: np.ndarray) -> bool:
 
 
 def mean_behaviour(ls: replay.LogSet, fx: np.ndarray, js: Sequence[int], seed: int = 0,
-                   fitness: str = "sqrt") -> tuple[replay.Behaviour, list]:
-    """Closed-loop re-runs of logs ``js`` under ``fx``, BEHAVIOUR_SEEDS noise seeds: a
-    stochastic model's prediction of a run is its mean over draws, not one draw.  Returns
-    the behaviour with the simulated survival, fitness and path distance averaged, and
-    the single draws."""
-    bs = [replay.behaviour(ls, fx, js, seed=seed + q, fitness=fitness) for q in range(BEHAVIOUR_SEEDS)]
+                   fitness: str = "sqrt", draws: int = BEHAVIOUR_SEEDS) -> tuple[replay.Behaviour, list]:
+    """Closed-loop re-runs of logs ``js`` under ``fx``, ``draws`` noise seeds (seed, seed + 1,
+    ...): a stochastic model's prediction of a run is its mean over draws, not one draw.
+    Returns the behaviour with the simulated survival, fitness and path distance averaged,
+    and the single draws."""
+    bs = [replay.behaviour(ls, fx, js, seed=seed + q, fitness=fitness) for q in range(draws)]
     mean = dataclasses.replace(bs[0], sim_survival_s=np.mean([b.sim_survival_s for b in bs], axis=0),
                                sim_raw=np.mean([b.sim_raw for b in bs], axis=0),
                                path_distance_m=np.mean([b.path_distance_m for b in bs], axis=0))
@@ -64,14 +64,14 @@ def mean_behaviour(ls: replay.LogSet, fx: np.ndarray, js: Sequence[int], seed: i
 
 
 def predicted_behaviour(ls: replay.LogSet, fx: np.ndarray, js: Sequence[int], seed: int = 0,
-                        fitness: str = "sqrt") -> tuple[replay.Behaviour, list]:
+                        fitness: str = "sqrt", draws: int = BEHAVIOUR_SEEDS) -> tuple[replay.Behaviour, list]:
     """What a simulator predicts for the logged runs ``js``: one closed-loop re-run when
     ``fx`` is deterministic (bit for bit :func:`replay.behaviour`), the mean over
     BEHAVIOUR_SEEDS draws (:func:`mean_behaviour`) when it is :func:`stochastic`, since one
     draw against one logged realisation compares two random runs.  Returns the behaviour
     and its draws (one when deterministic)."""
     if stochastic(fx):
-        return mean_behaviour(ls, fx, js, seed, fitness)
+        return mean_behaviour(ls, fx, js, seed, fitness, draws)
     b = replay.behaviour(ls, fx, js, seed=seed, fitness=fitness)
     return b, [b]
 
