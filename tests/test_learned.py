@@ -298,3 +298,30 @@ def test_crosstalk_share_is_read_where_it_shows_and_per_ping_is_not_a_place(tmp_
     assert 0.37 < p_next.mean() < 0.45              # p = 0.4 (0.34 diluted; 0.36 without the pose noise's losses)
     assert np.mean(p_next < 0.2) < 0.03           # diluted cells: few (were 6.5 % of these readings)
     assert np.mean(sens[cells, -1] > 0.5) < 0.02   # readings from a frozen field: few (were 6 %)
+
+
+def test_a_neighbour_heard_only_when_nearer_is_not_drawn_when_farther(tmp_path):
+    """Foreign cross-talk (a random left or right neighbour, only when it reads nearer): the
+    neighbour bins tell which of i-1, i+1 reads nearer, so the fit draws a neighbour about
+    p/2 of the time where it is nearer and (almost) never where it is farther; with one bin
+    for "either of +-1 nearer" it drew the farther one at 0.017-0.021 per reading."""
+    from gprobot.foreign import generate
+    progs = PROGS[:1] + ["(IFLTE FM MSD (IFLTE FR FL TL TR) (IFLTE BR EDG TR (IFLTE FR EDG TL RHALT)))"] \
+        + PROGS[1:] + ["(IFLTE BL FL FL TL)"]
+    d = tmp_path / "logs"
+    generate(progs, "crosstalk:p=0.25", 2, d, seed=0, time_limit_s=60.0)
+    ls = replay.load_logs([d])
+    train, _, _ = diagnosis.split_runs(ls)
+    tables, _ = learn.fit(ls, train, (), parts=("sensing",), pose_sigma=(0.005, 0.005))
+    rows = ls.rows(train)
+    S = replay.predict_sonar(ls, fx_mod.pack(()), rows)
+    cells = np.empty(S.shape, dtype=np.int64)
+    learn._cells(ls.world.arrays, np.ascontiguousarray(ls.poses[rows]), np.ascontiguousarray(S),
+                 kernel.ray_table(ls.bearings, ls.rp, fx_mod.pack(())), ls.rp[kernel.RP_RADIUS],
+                 ls.rp[kernel.RP_MAX_TR], learn._fx_with(fx_mod.pack(()), tables), cells)
+    sens = tables["sensing"].reshape(-1, L.cell_stride(learn.N_QUANTILES))
+    for mode, offset in ((2, 1), (1, -1)):
+        other = np.roll(S, -offset, axis=1)
+        farther, nearer = other - S > learn.SELF_TOL_M, S - other > learn.SELF_TOL_M
+        assert sens[cells[farther], mode].mean() < 0.008
+        assert 0.09 < sens[cells[nearer], mode].mean() < 0.16         # p / 2 = 0.125

@@ -34,6 +34,10 @@ RANGE_EDGES_M = (0.6, 0.9, 1.3, 1.8, 2.5, 3.5)
 INCIDENCE_EDGES_DEG = (20.0, 40.0, 60.0)
 IN_FORCE_EDGES = (1.0, 2.0, 3.0, 5.0, 8.0)
 NEIGHBOUR_MARGIN_M = 0.10     # a neighbour "sees much nearer" when shorter by this much
+#: the neighbour condition's bins: neither, only i-1 nearer, only i+1 nearer, both, only +-2
+#: nearer (3 before: +-1 either way, which let a cell draw the FARTHER of the two neighbours
+#: where an echo arrives only from a nearer one: foreign cross-talk 0.25, 0.017 per reading)
+NEIGHBOUR_BINS = 5
 N_QUANTILES = 16
 #: a reading within this of its own simulated reading comes from it; within NB_TOL of a
 #: neighbour's (and not its own), from that neighbour; beyond ABS_FROM of every source,
@@ -129,7 +133,7 @@ def _expected(world, poses, sim, rays, radius, max_tr, fx, out):
 
 
 def _header_tables(n_sonars: int, max_reading_m: float) -> dict:
-    return {"n_sonars": n_sonars, "neighbour_bins": 3, "n_quantiles": N_QUANTILES,
+    return {"n_sonars": n_sonars, "neighbour_bins": NEIGHBOUR_BINS, "n_quantiles": N_QUANTILES,
             "neighbour_margin_m": NEIGHBOUR_MARGIN_M, "max_reading_m": float(max_reading_m),
             "range_edges_m": np.array(RANGE_EDGES_M + (max_reading_m - 1e-6,)),
             "incidence_edges_rad": np.radians(INCIDENCE_EDGES_DEG),

@@ -13,8 +13,8 @@ Model class: binned empirical conditional distributions (docs/learned.md says wh
 
 * **sensing** - for each sonar's reading, given the sonar, the simulated
   reading's range bin, the incidence of its axis on the wall it meets, and
-  whether a neighbouring sonar (+-1, +-2, i.e. +-15 and +-30 deg) simulates a
-  much shorter range: the probabilities of seven *sources* (the sonar's own
+  which neighbouring sonars (only i-1, only i+1, both; only +-2, i.e. +-15 and
+  +-30 deg) simulate a much shorter range: the probabilities of seven *sources* (the sonar's own
   simulated reading, one of its four neighbours' - cross-talk, side lobes -, an
   absolute value - a dead or stuck sonar, a lost echo -, or its own reading plus
   a jump - the nearest ray's echo lost, a farther one heard) and the quantiles of
@@ -135,9 +135,15 @@ def sensing_cell(fx, sim, i, inc):
     r = _bin(b + int(fx[b + H_REDGES]), nr, fx, s)
     q = ni - 1 if inc < 0.0 else _bin(b + int(fx[b + H_IEDGES]), ni - 1, fx, inc)
     margin = fx[b + H_NB_MARGIN]
-    near1 = min(sim[(i + ns - 1) % ns], sim[(i + 1) % ns]) < s - margin
+    near_m = sim[(i + ns - 1) % ns] < s - margin
+    near_p = sim[(i + 1) % ns] < s - margin
     near2 = min(sim[(i + ns - 2) % ns], sim[(i + 2) % ns]) < s - margin
-    nb = 1 if near1 else (2 if near2 and nn > 2 else 0)
+    if nn >= 5:      # which of +-1 sees nearer: 1 only i-1, 2 only i+1, 3 both; 4 only +-2
+        nb = (1 if near_m else 0) + (2 if near_p else 0)
+        if nb == 0 and near2:
+            nb = 4
+    else:            # (files of 3 bins: +-1 either, only +-2, neither)
+        nb = 1 if (near_m or near_p) else (2 if near2 and nn > 2 else 0)
     return ((i * nr + r) * ni + q) * nn + nb
 
 
