@@ -204,9 +204,10 @@ def test_diagnose_falls_back_to_the_learned_effect_and_commands_take_it(dead_log
     rd = lrn["fit"]["readings"]
     g = rd["training_behaviour_gap_m"]
     # point readings only where better than the draws by more than their own noise
-    point = g["point"] < g["draws"] - learn.POINT_MARGIN_SE * rd["draws_gap_se_m"]
+    margin = learn.MARGIN_SE * rd["draws_gap_se_m"]
+    point = g["point"] < g["draws"] - margin
     assert rd["chosen"] == ("point" if point else "draws") and rd["draws_gap_se_m"] >= 0.0
-    assert lrn["adopted"] == (g[rd["chosen"]] < g["base"])
+    assert lrn["adopted"] == (g[rd["chosen"]] < g["base"] - margin)
     assert doc["model_used"] == ("learned" if lrn["adopted"] else "library")
     assert lrn["file"] == str(out.resolve()) and lrn["spec"].endswith(f"learned:file={out.resolve()}")
     lv = lrn["closure_heldout"]

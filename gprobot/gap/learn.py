@@ -50,7 +50,9 @@ MIN_MOTION_CELL = 100
 PERSIST_RATIO = 3.0           # a source that repeats this many times more often than chance follows the place
 MIN_BREAKS = 5                # periods' worth of prior on each persistence rate (the cell's share)
 MIN_SEEN = 10                 # readings where a source can be seen before its share is taken there
-POINT_MARGIN_SE = 2.0         # point readings replace draws only when better by this many s.e. of the draws' gaps
+#: point readings replace the draws, and the learned effect replaces the base simulator, only
+#: when better on the training runs by this many standard errors of the draws' own gaps
+MARGIN_SE = 2.0
 EFFICIENCY_MIN = 0.5          # a neighbour's share is divided by at most 1 / this for echoes the pose noise hides
 MOTION_Z = 3.0                # a cell's mean residual motion is kept when |mean| > z * its s.e.
 #: closed-loop re-runs of each held-out case under the learned effect (noise seeds seed..seed+K-1):
@@ -589,8 +591,10 @@ def _choose_readings(ls: replay.LogSet, train: Sequence[int], base: Sequence[fx_
     simulator's gap beside them says whether either helps the behaviour at all.
 
     The draws are the model as fitted (a distribution); point readings simplify it and are
-    kept only where they are better by more than POINT_MARGIN_SE standard errors of the
-    draws' own gaps: with a handful of training runs, each one realisation of the reality,
+    kept only where they are better by more than MARGIN_SE standard errors of the
+    draws' own gaps, and either helps the behaviour only when better than the base by as
+    much (foreign absorption 3.5 m: draws 0.048 m against the base's 0.052 m, adopted, and
+    the held-out survival gap went 0.1 -> 7.2 s): with a handful of training runs, each one realisation of the reality,
     a deterministic variant can match those realisations by luck (gprobot cross-talk 0.4:
     point 0.059 m against draws 0.085 m, and the point variant then survived every
     held-out draw that the reality survives in a third)."""
@@ -607,10 +611,10 @@ def _choose_readings(ls: replay.LogSet, train: Sequence[int], base: Sequence[fx_
         if not point:
             g = [closure.behaviour_gap_m(b, v) for b in draws]
             se = float(np.std(g, ddof=1) / math.sqrt(len(g))) if len(g) > 1 else 0.0
-    point = int(gap.get("point", np.inf) < gap["draws"] - POINT_MARGIN_SE * se)
+    point = int(gap.get("point", np.inf) < gap["draws"] - MARGIN_SE * se)
     chosen = "point" if point else "draws"
     return point, {"chosen": chosen, "training_behaviour_gap_m": gap, "draws_gap_se_m": se,
-                   "helps_training_behaviour": bool(gap[chosen] < gap["base"])}
+                   "helps_training_behaviour": bool(gap[chosen] < gap["base"] - MARGIN_SE * se)}
 
 
 def fallback(ls: replay.LogSet, parts: Sequence, train: Sequence[int], held: Sequence[int], rows: np.ndarray,
