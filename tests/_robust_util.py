@@ -1,4 +1,5 @@
 """Shared helpers of the robust test files (test_robust*.py): the CLI, a run stopped by Ctrl-C, the experiment."""
+import json
 import sys
 from pathlib import Path
 
@@ -33,3 +34,24 @@ def experiment():
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
     import robust_transfer
     return robust_transfer
+
+
+#: a diagnosis that stands in for the real one in the tiny experiment runs (a real one takes a minute)
+CANNED_DIAGNOSIS = {"verdict": "identified", "spec": "latency:latency_s=0.3",
+                    "effects": [{"name": "latency", "values": {"latency_s": 0.3}, "uncertainty": {"latency_s": 0.05}}],
+                    "ambiguous_with": [], "seconds": 0.0}
+
+
+def run_tiny_experiment(tmp_path, monkeypatch, *args):
+    """``robust_transfer.py --tiny ARGS`` with the canned diagnosis; (module, its JSON document, the GP
+    tasks it ran by method)."""
+    import numba
+    rt = experiment()
+    monkeypatch.setenv("NUMBA_NUM_THREADS", str(numba.config.NUMBA_NUM_THREADS))
+    monkeypatch.setattr(rt, "diagnose_task", lambda t: dict(CANNED_DIAGNOSIS))
+    seen = []
+    real_task = rt.evolve_task
+    monkeypatch.setattr(rt, "evolve_task", lambda t: (seen.append(t), real_task(t))[1])
+    assert rt.main(["--tiny", "--out", str(tmp_path), "--workers", "1", *args]) == 0
+    doc = json.loads((tmp_path / "robust_transfer_quick.json").read_text())
+    return rt, doc, {t["method"]: t for t in seen}

@@ -12,7 +12,7 @@ from gprobot.sim.simulator import Simulator
 from gprobot.sim.world import load_world
 from gprobot.tree import Population
 
-from _robust_util import experiment, run_cli, run_cli_stopped
+from _robust_util import experiment, run_cli, run_cli_stopped, run_tiny_experiment
 
 PROGRAMS = ["(IFLTE FR FL TL TR)", "(IFLTE FL EDG TR (IFLTE FR EDG TL RHALT))", "TL", "(IFLTE BL FL FL TL)"]
 SHORT = RobotConfig(time_limit_s=20.0)
@@ -139,22 +139,9 @@ def test_ceiling_tests_on_the_test_poses_in_the_training_simulators():
 def test_experiment_with_per_configuration_poses_and_the_pose_control(tmp_path, monkeypatch):
     """The pipeline at tiny size with --robust-poses per-configuration and --pose-control (a canned
     diagnosis stands in for the real one, as in test_robust.py)."""
-    import numba
-    rt = experiment()
-    monkeypatch.setenv("NUMBA_NUM_THREADS", str(numba.config.NUMBA_NUM_THREADS))
-    canned = {"verdict": "identified", "spec": "latency:latency_s=0.3",
-              "effects": [{"name": "latency", "values": {"latency_s": 0.3}, "uncertainty": {"latency_s": 0.05}}],
-              "ambiguous_with": [], "seconds": 0.0}
-    monkeypatch.setattr(rt, "diagnose_task", lambda t: dict(canned))
-    seen = []
-    real_task = rt.evolve_task
-    monkeypatch.setattr(rt, "evolve_task", lambda t: (seen.append(t), real_task(t))[1])
-    assert rt.main(["--tiny", "--out", str(tmp_path), "--workers", "1", "--robust-poses", "per-configuration",
-                    "--pose-control"]) == 0
-    doc = json.loads((tmp_path / "robust_transfer_quick.json").read_text())
+    rt, doc, by = run_tiny_experiment(tmp_path, monkeypatch, "--robust-poses", "per-configuration", "--pose-control")
     assert [r["method"] for r in doc["table"]] == list(rt.BASE_METHODS) + [rt.POSE_CONTROL]
     assert doc["settings"]["robust_poses"] == "per-configuration"
-    by = {t["method"]: t for t in seen}
     # only the robust sets and the control run per-configuration poses; nominal and corrected keep their tasks
     assert all(by[m].get("robust_poses") == "per-configuration" for m in rt.ROBUST + (rt.POSE_CONTROL,))
     assert "robust_poses" not in by["nominal"] and "robust_poses" not in by["corrected"]
@@ -247,21 +234,9 @@ def test_cli_all_run_stores_its_setting_and_resumes_exactly(tmp_path, capsys, mo
 
 
 def test_experiment_all_poses_on_some_sets(tmp_path, monkeypatch):
-    import numba
-    rt = experiment()
-    monkeypatch.setenv("NUMBA_NUM_THREADS", str(numba.config.NUMBA_NUM_THREADS))
-    canned = {"verdict": "identified", "spec": "latency:latency_s=0.3",
-              "effects": [{"name": "latency", "values": {"latency_s": 0.3}, "uncertainty": {"latency_s": 0.05}}],
-              "ambiguous_with": [], "seconds": 0.0}
-    monkeypatch.setattr(rt, "diagnose_task", lambda t: dict(canned))
-    seen = []
-    real_task = rt.evolve_task
-    monkeypatch.setattr(rt, "evolve_task", lambda t: (seen.append(t), real_task(t))[1])
-    assert rt.main(["--tiny", "--out", str(tmp_path), "--workers", "1", "--robust-poses", "all",
-                    "--sets", "robust-grid", "--pose-control"]) == 0
-    doc = json.loads((tmp_path / "robust_transfer_quick.json").read_text())
+    rt, doc, by = run_tiny_experiment(tmp_path, monkeypatch, "--robust-poses", "all", "--sets", "robust-grid",
+                                      "--pose-control")
     assert [r["method"] for r in doc["table"]] == ["nominal", "corrected", "robust-grid", rt.POSE_CONTROL]
-    by = {t["method"]: t for t in seen}
     assert set(by) == {"nominal", "corrected", "robust-grid", rt.POSE_CONTROL}
     assert by["robust-grid"]["robust_poses"] == "all"
     assert by[rt.POSE_CONTROL]["robust_poses"] == "per-configuration"     # the control's task (and cache key) kept
