@@ -84,23 +84,21 @@ def _generate(case: dict, logs: Path, sealed: Path, runs: int, T: float, seed: i
 REPLICATE_NOISE_OFFSET = 7919
 
 
-def reality_floor(logs: Path, replicate: Path, heldout: list) -> dict:
+def reality_floor(logs: Path, replicate: Path, heldout: list, reality: dict) -> dict:
     """How far two realisations of one pseudo-reality already differ on the held-out runs
     (same controllers and start poses, every random draw redrawn): the behavioural gap that
-    even a perfect stochastic model shows against one realisation, in the closure's terms."""
+    even a perfect stochastic model shows against one realisation, in the closure's terms.
+    Survival and fitness are closure.reality_spread of the first two of ``reality``
+    (:func:`realisations`: the logged one and the replicate); the path is compared here."""
     la, lb = replay.load_logs([logs]), replay.load_logs([replicate])
-    ja = [la.names.index(n) for n in heldout]
-    jb = [lb.names.index(n) for n in heldout]
-    f0 = fx.pack(())
-    ba, bb = replay.behaviour(la, f0, ja), replay.behaviour(lb, f0, jb)
     path = []
-    for a, b in zip(ja, jb):
+    for a, b in zip((la.names.index(n) for n in heldout), (lb.names.index(n) for n in heldout)):
         pa = la.poses[la.starts[a]:la.starts[a + 1]]
         pb = lb.poses[lb.starts[b]:lb.starts[b + 1]]
         n = min(len(pa), len(pb))
         path.append(float(np.hypot(pa[:n, 0] - pb[:n, 0], pa[:n, 1] - pb[:n, 1]).mean()))
-    return {"survival_gap_s": float(np.abs(ba.log_survival_s - bb.log_survival_s).mean()),
-            "fitness_gap": float(np.abs(ba.log_raw - bb.log_raw).mean()),
+    return {"survival_gap_s": closure.reality_spread(np.asarray(reality["survival_s"][:2])),
+            "fitness_gap": closure.reality_spread(np.asarray(reality["raw_fitness"][:2])),
             "path_distance_m": float(np.mean(path))}
 
 
@@ -156,15 +154,16 @@ def case_task(t: dict) -> dict:
         rep = tmp / "replicate"
         _generate(t, rep, tmp / "replicate.truth.json", t["runs"], t["time_limit_s"], t["seed"],
                   noise_seed=t["seed"] + REPLICATE_NOISE_OFFSET)
-        floor = reality_floor(logs, rep, doc["closure"]["heldout_logs"])
         reps = [logs, rep]
         for k in range(2, t.get("realisations", REALISATIONS)):
             reps.append(tmp / f"replicate{k}")
             _generate(t, reps[-1], tmp / f"replicate{k}.truth.json", t["runs"], t["time_limit_s"], t["seed"],
                       noise_seed=t["seed"] + k * REPLICATE_NOISE_OFFSET)
         held = doc["closure"]["heldout_logs"]
+        reality = realisations(reps, held)
+        floor = reality_floor(logs, rep, held, reality)
         lrn = doc.get("learned") or {"used": False}
-        expected = {"reality": realisations(reps, held), "draws": t.get("model_draws", closure.BEHAVIOUR_SEEDS),
+        expected = {"reality": reality, "draws": t.get("model_draws", closure.BEHAVIOUR_SEEDS),
                     "models": model_draws(logs, held, doc, Path(lrn["file"]) if lrn.get("file") else None, t["seed"],
                                           t.get("model_draws", closure.BEHAVIOUR_SEEDS))}
         blob = None
