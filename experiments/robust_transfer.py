@@ -123,7 +123,12 @@ def realities(st: dict, seed: int) -> list[dict]:
 
 # --------------------------------------------------------------------------- tasks (run on workers)
 def diagnose_task(t: dict) -> dict:
-    """Record logs in a pseudo-reality (either generator), then diagnose them from the logs alone."""
+    """Record logs in a pseudo-reality (either generator), then diagnose them from the logs alone.
+
+    When the diagnosis adopts a learned effect (``model_used == "learned"``: the library left a part
+    unexplained), the result carries its file's bytes (base64, ``learned_npz``); :func:`keep_learned`
+    writes them into the task cache under a content-hashed name."""
+    import base64
     from gprobot.gap import diagnosis, recorder
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
@@ -135,11 +140,37 @@ def diagnose_task(t: dict) -> dict:
             from gprobot.foreign import generate
             generate(PROGS, t["spec"], t["log_runs"], logs, seed=t["seed"], time_limit_s=t["log_s"],
                      truth_path=truth, created="2026-01-01T00:00:00Z")
-        doc = diagnosis.diagnose([logs], seed=t["seed"]).doc          # never sees the truth file
-    return {"verdict": doc.get("verdict"), "spec": doc.get("spec") or "none",
-            "effects": [{"name": e["name"], "values": e.get("values", {}), "uncertainty": e.get("uncertainty", {})}
-                        for e in doc.get("effects", [])],
-            "ambiguous_with": list(doc.get("ambiguous_with", [])), "seconds": time.perf_counter() - t0}
+        learned = Path(tmp) / "learned.npz"
+        doc = diagnosis.diagnose([logs], seed=t["seed"], learned_out=learned).doc    # never sees the truth file
+        used = doc.get("model_used") == "learned"
+        blob = base64.b64encode(learned.read_bytes()).decode("ascii") if used else None
+    out = {"verdict": doc.get("verdict"), "spec": doc.get("spec") or "none",
+           "effects": [{"name": e["name"], "values": e.get("values", {}), "uncertainty": e.get("uncertainty", {})}
+                       for e in doc.get("effects", [])],
+           "ambiguous_with": list(doc.get("ambiguous_with", [])), "seconds": time.perf_counter() - t0}
+    if used:
+        out.update({"model_used": "learned", "learned_npz": blob})
+    return out
+
+
+def keep_learned(d: dict, folder: Path) -> dict:
+    """A diagnosis result with its learned file (if any) written to ``folder/learned_<sha256[:16]>.npz``:
+    the document ``robust.diagnosis_draws`` reads (``learned.file``), without the bytes.  The name
+    follows the content, so the robust-diagnosis tasks that carry the path change key when the fit
+    does.  A result without a learned effect is returned as it is."""
+    import base64
+    import hashlib
+    if "learned_npz" not in d:
+        return d
+    data = base64.b64decode(d["learned_npz"])
+    sha = hashlib.sha256(data).hexdigest()
+    path = Path(folder).resolve() / f"learned_{sha[:16]}.npz"
+    if not path.is_file():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(data)
+    out = {k: v for k, v in d.items() if k != "learned_npz"}
+    out["learned"] = {"file": str(path), "sha256": sha}
+    return out
 
 
 def test_poses(world, seed: int) -> np.ndarray:
@@ -470,6 +501,72 @@ def compare_markdown(out: dict, a: str, b: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def merge_runs(base: dict, part: dict) -> dict:
+    """``base`` (a finished run) with the cells of ``part`` (a rerun of some robust sets in some
+    realities, same GP seeds and test seed) put in, and the statistics recomputed from the per-run counts.
+
+    The table, per-reality and across-reality tests are :func:`summarise`'s (the champion/best-of-run
+    selection is left out: it needs both programs' tests).  ``replaced`` gives, per reality rerun, the
+    new cell beside the old one with paired sign-flip tests per GP run (new against old, new against
+    nominal: the same seed's nominal run) and :func:`summarise`'s unpaired per-run test against nominal;
+    ``pairs`` the share of (reality, run) pairs passing >= 8/10 per set with its Wilson interval."""
+    global METHODS
+    st = dict(base["settings"])
+    if part["settings"]["gp_seeds"] != st["gp_seeds"] or part["settings"]["seed"] != st["seed"]:
+        raise SystemExit("--merge: the two runs have different GP seeds or seeds")
+    new = {row["method"]: row["cells"] for row in part["table"] if row["method"] in ROBUST}
+    pdiag = {r["key"]: r["diagnosis"] for r in part["realities"]}
+    reals = [{**r, "diagnosis": pdiag.get(r["key"], r["diagnosis"])} for r in base["realities"]]
+    old = {row["method"]: row["cells"] for row in base["table"]}
+    METHODS = tuple(old)
+    seeds = range(st["seeds"])
+
+    def tests(k: int) -> list[bool]:
+        return [True] * k + [False] * (TEST_RUNS - k)
+    cells = {m: {k: (new[m][k] if k in new.get(m, {}) else c) for k, c in cs.items()} for m, cs in old.items()}
+    runs = {(m, k, s): {"tests": {k: tests(c["per_run_survived"][s])}} for m, cs in cells.items()
+            for k, c in cs.items() for s in seeds}
+    out = summarise(reals, {r["key"]: r["diagnosis"] for r in reals}, runs, {**st, "validate": 0})
+    nom = old["nominal"]
+    replaced = {}
+    for m, cs in new.items():
+        for k, c in cs.items():
+            o, n0 = old[m][k]["per_run_survived"], nom[k]["per_run_survived"]
+            x = c["per_run_survived"]
+            replaced[f"{m}|{k}"] = {
+                "new": c, "old": old[m][k], "nominal": nom[k],
+                "paired_p_new_vs_old": _common.paired_p([a - b for a, b in zip(x, o)]),
+                "paired_p_new_vs_nominal": _common.paired_p([a - b for a, b in zip(x, n0)]),
+                "permutation_p_new_vs_nominal": _common.permutation_p(x, n0),
+                "runs_better_worse_than_old": [int(sum(a > b for a, b in zip(x, o))), int(sum(a < b for a, b in zip(x, o)))],
+                "runs_better_worse_than_nominal": [int(sum(a > b for a, b in zip(x, n0))),
+                                                   int(sum(a < b for a, b in zip(x, n0)))]}
+    pairs = {}
+    for row in out["table"]:
+        k = sum(c["runs_with_8_of_10"] for c in row["cells"].values())
+        n = sum(len(c["per_run_survived"]) for c in row["cells"].values())
+        pairs[row["method"]] = {"passing": k, "pairs": n, "share": k / n, "wilson95": list(_common.wilson(k, n))}
+    return {"command": _common.command_line(), "settings": st, "realities": reals, **out, "replaced": replaced,
+            "pairs": pairs, "merged_from": {"base": base.get("command"), "part": part.get("command")}}
+
+
+def merge_markdown(doc: dict) -> str:
+    lines = [table_markdown(doc), "| set, reality | new: survived, runs >= 8/10 | old | nominal | new vs old: runs "
+             "better / worse, paired p | new vs nominal: runs better / worse, paired p, unpaired p |",
+             "|---|---|---|---|---|---|"]
+    for key, v in doc["replaced"].items():
+        f = (lambda c: f"{c['survived']}/{c['tests']}, {c['runs_with_8_of_10']}/{len(c['per_run_survived'])}")
+        bo, bn = v["runs_better_worse_than_old"], v["runs_better_worse_than_nominal"]
+        lines.append(f"| {key} | {f(v['new'])} | {f(v['old'])} | {f(v['nominal'])} | {bo[0]} / {bo[1]}, "
+                     f"{v['paired_p_new_vs_old']:.3g} | {bn[0]} / {bn[1]}, {v['paired_p_new_vs_nominal']:.3g}, "
+                     f"{v['permutation_p_new_vs_nominal']:.3g} |")
+    lines += ["", "| set | (reality, run) pairs >= 8/10 | Wilson 95 % |", "|---|---|---|"]
+    for m, v in doc["pairs"].items():
+        lines.append(f"| {m} | {v['passing']}/{v['pairs']} ({100 * v['share']:.0f} %) | "
+                     f"{100 * v['wilson95'][0]:.0f}-{100 * v['wilson95'][1]:.0f} % |")
+    return "\n".join(lines) + "\n"
+
+
 def _spearman(x, y) -> float | None:
     """Spearman's rho, None where one side is constant (undefined)."""
     from scipy.stats import spearmanr
@@ -496,6 +593,13 @@ def main(argv=None) -> int:
     ap.add_argument("--sets", default=",".join(ROBUST), metavar="SET,SET",
                     help="the robust sets to run (default: all three); nominal and corrected always run (from the "
                          "cache when they ran before), e.g. --sets robust-grid,robust-diagnosis to fit a budget")
+    ap.add_argument("--realities", default=None, metavar="KEY,KEY",
+                    help="run in these pseudo-realities only (e.g. g2-outside,f2-outside; default: all); the "
+                         "nominal runs are then tested in these only, so their tasks are not those of a full run")
+    ap.add_argument("--merge", type=Path, nargs=2, default=None, metavar=("BASE.json", "PART.json"),
+                    help="no runs: BASE's results with PART's cells put in for the robust sets and realities PART "
+                         "ran (same seeds; e.g. a --realities rerun), statistics recomputed; writes "
+                         "OUT/<PART stem>_merged.json and _table.md")
     ap.add_argument("--compare", type=Path, nargs=2, default=None, metavar=("A.json", "B.json"),
                     help="no runs: compare two finished runs of the same seeds set by set (B against A, paired per "
                          "GP run); writes OUT/<B stem>_vs_<A stem>.json and .md")
@@ -520,6 +624,15 @@ def main(argv=None) -> int:
     if not chosen or any(x not in ROBUST for x in chosen):
         ap.error(f"--sets takes a comma-separated list of {', '.join(ROBUST)}, got {a.sets!r}")
     METHODS = BASE_METHODS[:2] + tuple(m for m in ROBUST if m in chosen) + ((POSE_CONTROL,) if a.pose_control else ())
+    if a.merge:
+        import json
+        out = merge_runs(*(json.loads(x.read_text()) for x in a.merge))
+        md = merge_markdown(out)
+        print(md)
+        stem = f"{a.merge[1].stem}_merged"
+        _common.write_json(a.out / f"{stem}.json", out)
+        (a.out / f"{stem}_table.md").write_text(md)
+        return 0
     if a.compare:
         import json
         A, B = (json.loads(x.read_text()) for x in a.compare)
@@ -565,6 +678,13 @@ def main(argv=None) -> int:
             ap.error("--generations takes G >= 1")
         st["generations"] = a.generations
     reals = realities(st, a.seed)
+    if a.realities:
+        chosen_r = [x.strip() for x in a.realities.split(",") if x.strip()]
+        bad = [x for x in chosen_r if x not in {r["key"] for r in reals}]
+        if bad or not chosen_r:
+            ap.error(f"--realities takes a comma-separated list of {', '.join(r['key'] for r in reals)}, "
+                     f"got {a.realities!r}")
+        reals = [r for r in reals if r["key"] in chosen_r]
     gp_seeds = [a.seed * 100 + k + 1 for k in range(st["seeds"])]
     test_seed = a.seed * 1000 + 17
     name = "robust_transfer_quick" if size in ("tiny", "quick") else "robust_transfer"
@@ -582,10 +702,11 @@ def main(argv=None) -> int:
         common["validate"] = st["validate"]
     if st.get("validate_candidates"):
         common["validate_candidates"] = st["validate_candidates"]
+    # "learned": the task's result carries an adopted learned effect's file (a result cached before that did not)
     dtasks = [{"task": "diagnose", **{k: r[k] for k in ("generator", "spec", "seed")},
-               "log_runs": st["log_runs"], "log_s": st["log_s"]} for r in reals]
+               "log_runs": st["log_runs"], "log_s": st["log_s"], "learned": True} for r in reals]
     dres = runner.run_tasks(task, dtasks, cache=cache, desc="diagnoses", scheduler=scheduler, workers=a.workers)
-    diags = {r["key"]: d for r, d in zip(reals, dres)}
+    diags = {r["key"]: keep_learned(d, cache) for r, d in zip(reals, dres)}
 
     grid_conf = robust.to_json(robust.parse(st["grid"], a.seed))
     rand = robust.parse(f"random:{st['random_n']}:{RANDOM_BODY}", a.seed)

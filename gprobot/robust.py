@@ -20,7 +20,10 @@ SPEC (``docs/robust.md`` has the full grammar and the reasons):
   ``gprobot diagnose --json`` document: each fitted magnitude from a normal at
   its value and 1-sigma uncertainty, clipped to the effect's range; effects the
   diagnosis could not tell apart (``ambiguous_with``) are switched on in half of
-  the draws at magnitudes drawn from the blind-validation ranges;
+  the draws at magnitudes drawn from the blind-validation ranges; when the
+  diagnosis used a learned effect (``model_used == "learned"``: the library left
+  a part unexplained, ``docs/learned.md``), every draw carries it on top of the
+  fitted part (its file, ``learned.file``, read relative to the diagnosis file);
 * ``SPEC & SPEC`` - the union of several sets.
 
 Parameters not named keep the effect's defaults (as in ``--effects``).  The
@@ -247,7 +250,31 @@ def _diagnosis_doc(path: Path, spec: str) -> dict:
     return doc
 
 
-def diagnosis_draws(doc: dict, n: int, seed: int, spec: str = "diagnosis") -> list[Configuration]:
+def diagnosis_learned(doc: dict, base: Path | str | None = None, spec: str = "diagnosis") -> tuple:
+    """The learned effect a diagnosis document used, as a 1-tuple, or ``()`` when it used none.
+
+    A diagnosis uses one when ``model_used`` is ``"learned"`` (the library left a part unexplained and
+    the fit was adopted; ``docs/learned.md``); its file is ``learned.file``, a relative path read
+    against ``base`` (the diagnosis file's folder).  Built by the ``--effects learned:FILE`` parser
+    (:func:`gprobot.sim.effects.parse_spec`); a diagnosis that kept no file, or a missing or bad file,
+    is a one-line UsageError."""
+    if doc.get("model_used") != "learned":
+        return ()
+    lrn = doc.get("learned") if isinstance(doc.get("learned"), dict) else {}
+    file = lrn.get("file")
+    if not isinstance(file, str) or not file:
+        raise UsageError(f"robust spec {spec!r}: the diagnosis used a learned effect but names no file "
+                         "(diagnose with --learned-out FILE or --report DIR to keep it)")
+    path = Path(file).expanduser()
+    if not path.is_absolute() and base is not None:
+        path = Path(base) / path
+    if not path.is_file():
+        raise UsageError(f"robust spec {spec!r}: the diagnosis' learned file {path} does not exist")
+    return fx.parse_spec(f"{fx.Learned.name}:file={path}")
+
+
+def diagnosis_draws(doc: dict, n: int, seed: int, spec: str = "diagnosis",
+                    base: Path | str | None = None) -> list[Configuration]:
     """``n`` configurations drawn from a diagnosis document (see the module docstring).
 
     Read defensively: an effect entry needs ``name`` and ``values`` (a dict of
@@ -256,6 +283,14 @@ def diagnosis_draws(doc: dict, n: int, seed: int, spec: str = "diagnosis") -> li
     out (the effect keeps its default there).  An effect the simulator does not
     know is refused with a one-line error.  A diagnosis with no effects
     (verdict ``none``) gives the nominal simulator.
+
+    The learned effect a diagnosis used (:func:`diagnosis_learned`; ``base``: the folder its
+    relative file is read against) is added to every draw, unchanged: it has no magnitude to
+    draw, and it draws its readings from the simulator's random stream, which every configuration
+    shares.  It takes nothing from the draws' random numbers, so the library part of the draws is
+    the same with it or without it (a diagnosis with no learned effect gives exactly the draws it
+    gave before).  Draws that come out identical (no fitted magnitude with an uncertainty) are
+    evaluated once (:class:`RobustFitness`).
     """
     from .gap.recorder import BLIND_MAGNITUDES
     if n < 1:
@@ -280,6 +315,7 @@ def diagnosis_draws(doc: dict, n: int, seed: int, spec: str = "diagnosis") -> li
     tied = [t for t in (doc.get("ambiguous_with") or []) if isinstance(t, str) and t in fx.EFFECTS
             and t not in names and t in BLIND_MAGNITUDES]
     tied = list(dict.fromkeys(tied))
+    extra = diagnosis_learned(doc, base, spec)
     rng = np.random.default_rng([int(seed), 0xD1A6, n])
     out = []
     for _ in range(n):
@@ -300,7 +336,7 @@ def diagnosis_draws(doc: dict, n: int, seed: int, spec: str = "diagnosis") -> li
                   if f.name not in cls.form_params}      # the effect's form: the library's
             if on:
                 conf.append(_make(cls, kw, spec))
-        out.append(tuple(conf))
+        out.append(tuple(conf) + extra)
     return out
 
 
@@ -348,7 +384,7 @@ def parse(spec: str, seed: int = 0) -> ConfigurationSet:
             if not path.lower().endswith(".json"):
                 raise UsageError(f"bad robust spec {part!r}; use grid:EFFECT:param=a|b;..., "
                                  "random:N:EFFECT:param=lo..hi;... or DIAGNOSIS.json[:N]")
-            got = diagnosis_draws(_diagnosis_doc(Path(path), part), n, seed + j, part)
+            got = diagnosis_draws(_diagnosis_doc(Path(path), part), n, seed + j, part, base=Path(path).parent)
             kind = "diagnosis"
         confs.extend(got)
         kinds.extend([kind] * len(got))
@@ -357,15 +393,24 @@ def parse(spec: str, seed: int = 0) -> ConfigurationSet:
 
 
 def to_json(cs: ConfigurationSet) -> list:
-    """JSON-able configurations with full-precision magnitudes (stored in a run's settings)."""
+    """JSON-able configurations with full-precision magnitudes (stored in a run's settings); a learned
+    effect is ``{"effect": "learned", "file": ABSOLUTE PATH}``."""
     return [[{"effect": e.name, **e.magnitudes()} for e in c] for c in cs.configurations]
+
+
+def _effect_from_json(d: dict) -> fx.Effect:
+    """One stored effect: a library effect from its magnitudes; one outside the library (the learned
+    effect) through the ``--effects`` spec parser, which is where its file is read and checked."""
+    kw = {k: v for k, v in d.items() if k != "effect"}
+    if d["effect"] in fx.EFFECTS:
+        return fx.EFFECTS[d["effect"]](**kw)
+    return fx.parse_spec(f"{d['effect']}:" + ",".join(f"{k}={v}" for k, v in kw.items()))[0]
 
 
 def from_json(spec: str, doc: list, kinds: Sequence[str] | None = None) -> ConfigurationSet:
     """The inverse of :func:`to_json` (a resumed run rebuilds its set without re-drawing)."""
     try:
-        confs = tuple(tuple(fx.EFFECTS[d["effect"]](**{k: v for k, v in d.items() if k != "effect"})
-                            for d in c) for c in doc)
+        confs = tuple(tuple(_effect_from_json(d) for d in c) for c in doc)
     except (KeyError, TypeError, ValueError) as exc:
         raise UsageError(f"stored robust configurations are unreadable: {exc}") from None
     return ConfigurationSet(spec, confs, tuple(kinds) if kinds is not None else ("stored",) * len(confs))
@@ -412,18 +457,32 @@ class RobustFitness:
         elif self.poses == "all":
             per_conf = [all_poses(world, cases, len(configurations), seed)] * len(configurations)
             _check_simulations(len(configurations), len(per_conf[0]))
-        self.simulators = [Simulator(world, cases=cs, robot=robot or RobotConfig(), sonar=sonar or SonarConfig(),
-                                     effects=merged(base, c), fitness=fitness, seed=seed, threads=threads,
-                                     memo=memo, memo_mb=mb)
-                           for c, cs in zip(configurations.configurations, per_conf)]
+        # one Simulator per distinct (effects, start poses): configurations that came out identical (draws
+        # from a diagnosis with nothing to draw, e.g. only a learned effect) share it and are evaluated once;
+        # every configuration has the same noise seed, so that is exactly what K copies would give
+        made = {}
+        self.simulators = []
+        for c, cs in zip(configurations.configurations, per_conf):
+            effs = merged(base, c)
+            key = (effs, cs if isinstance(cs, (int, np.integer)) else np.asarray(cs).tobytes())
+            if key not in made:
+                made[key] = Simulator(world, cases=cs, robot=robot or RobotConfig(), sonar=sonar or SonarConfig(),
+                                      effects=effs, fitness=fitness, seed=seed, threads=threads, memo=memo,
+                                      memo_mb=mb)
+            self.simulators.append(made[key])
 
     @property
     def starts(self) -> np.ndarray:
         return self.simulators[0].starts
 
     def per_configuration(self, population, generation: int = 0) -> list[FitnessResult]:
-        """Each configuration's own FitnessResult (the simulator's seam, with its cache and memo)."""
-        return [sim(population, generation) for sim in self.simulators]
+        """Each configuration's own FitnessResult (the simulator's seam, with its cache and memo); a
+        simulator that several identical configurations share is run once."""
+        done = {}
+        for sim in self.simulators:
+            if id(sim) not in done:
+                done[id(sim)] = sim(population, generation)
+        return [done[id(sim)] for sim in self.simulators]
 
     def __call__(self, population, generation: int = 0) -> FitnessResult:
         per = self.per_configuration(population, generation)
