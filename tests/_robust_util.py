@@ -42,16 +42,24 @@ CANNED_DIAGNOSIS = {"verdict": "identified", "spec": "latency:latency_s=0.3",
                     "ambiguous_with": [], "seconds": 0.0}
 
 
-def run_tiny_experiment(tmp_path, monkeypatch, *args):
-    """``robust_transfer.py --tiny ARGS`` with the canned diagnosis; (module, its JSON document, the GP
-    tasks it ran by method)."""
+def run_tiny_experiment(tmp_path, monkeypatch, *args, diagnosis=None):
+    """``robust_transfer.py --tiny ARGS`` with the canned diagnosis (or ``diagnosis``); (module, its JSON
+    document, the GP tasks it ran by method)."""
     import numba
     rt = experiment()
     monkeypatch.setenv("NUMBA_NUM_THREADS", str(numba.config.NUMBA_NUM_THREADS))
-    monkeypatch.setattr(rt, "diagnose_task", lambda t: dict(CANNED_DIAGNOSIS))
+    canned = CANNED_DIAGNOSIS if diagnosis is None else diagnosis
+    monkeypatch.setattr(rt, "diagnose_task", lambda t: dict(canned))
     seen = []
     real_task = rt.evolve_task
     monkeypatch.setattr(rt, "evolve_task", lambda t: (seen.append(t), real_task(t))[1])
     assert rt.main(["--tiny", "--out", str(tmp_path), "--workers", "1", *args]) == 0
     doc = json.loads((tmp_path / "robust_transfer_quick.json").read_text())
     return rt, doc, {t["method"]: t for t in seen}
+
+
+def learned_file(folder, name="fit.npz"):
+    """A small learned-effect file that changes behaviour (a residual heading of 0.02 rad per period on
+    identity sensing tables): test_learned's tables, written to ``folder/name``."""
+    import test_learned
+    return test_learned._file(Path(folder), name, motion=(0.0, 0.0, 0.02))
