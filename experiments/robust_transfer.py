@@ -126,8 +126,8 @@ def diagnose_task(t: dict) -> dict:
     """Record logs in a pseudo-reality (either generator), then diagnose them from the logs alone.
 
     When the diagnosis adopts a learned effect (``model_used == "learned"``: the library left a part
-    unexplained), the result carries its file's bytes (base64, ``learned_npz``); :func:`keep_learned`
-    writes them into the task cache under a content-hashed name."""
+    unexplained), the result carries its file's bytes (base64, ``learned_npz``) and its base
+    (``learned_base``); :func:`keep_learned` writes the file into the task cache under a content-hashed name."""
     import base64
     from gprobot.gap import diagnosis, recorder
     t0 = time.perf_counter()
@@ -149,7 +149,7 @@ def diagnose_task(t: dict) -> dict:
                        for e in doc.get("effects", [])],
            "ambiguous_with": list(doc.get("ambiguous_with", [])), "seconds": time.perf_counter() - t0}
     if used:
-        out.update({"model_used": "learned", "learned_npz": blob})
+        out.update({"model_used": "learned", "learned_npz": blob, "learned_base": doc["learned"].get("base", "none")})
     return out
 
 
@@ -168,8 +168,8 @@ def keep_learned(d: dict, folder: Path) -> dict:
     if not path.is_file():
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(data)
-    out = {k: v for k, v in d.items() if k != "learned_npz"}
-    out["learned"] = {"file": str(path), "sha256": sha}
+    out = {k: v for k, v in d.items() if k not in ("learned_npz", "learned_base")}
+    out["learned"] = {"file": str(path), "sha256": sha, "base": d.get("learned_base", "none")}
     return out
 
 
@@ -702,9 +702,10 @@ def main(argv=None) -> int:
         common["validate"] = st["validate"]
     if st.get("validate_candidates"):
         common["validate_candidates"] = st["validate_candidates"]
-    # "learned": the task's result carries an adopted learned effect's file (a result cached before that did not)
+    # "learned": the task's result carries an adopted learned effect's file (a result cached before that did
+    # not; 2: and its base)
     dtasks = [{"task": "diagnose", **{k: r[k] for k in ("generator", "spec", "seed")},
-               "log_runs": st["log_runs"], "log_s": st["log_s"], "learned": True} for r in reals]
+               "log_runs": st["log_runs"], "log_s": st["log_s"], "learned": 2} for r in reals]
     dres = runner.run_tasks(task, dtasks, cache=cache, desc="diagnoses", scheduler=scheduler, workers=a.workers)
     diags = {r["key"]: keep_learned(d, cache) for r, d in zip(reals, dres)}
 

@@ -251,11 +251,14 @@ def _diagnosis_doc(path: Path, spec: str) -> dict:
 
 
 def diagnosis_learned(doc: dict, base: Path | str | None = None, spec: str = "diagnosis") -> tuple:
-    """The learned effect a diagnosis document used, as a 1-tuple, or ``()`` when it used none.
+    """The learned model a diagnosis document used: its base's library effects and the learned effect
+    (last), or ``()`` when it used none.
 
     A diagnosis uses one when ``model_used`` is ``"learned"`` (the library left a part unexplained and
     the fit was adopted; ``docs/learned.md``); its file is ``learned.file``, a relative path read
-    against ``base`` (the diagnosis file's folder).  Built by the ``--effects learned:FILE`` parser
+    against ``base`` (the diagnosis file's folder); ``learned.base`` (a spec, absent: ``none``) is the
+    library physics the residual was fitted on top of, which may hold a partial library fit that is not
+    among the diagnosis' named ``effects``.  Built by the ``--effects`` parser
     (:func:`gprobot.sim.effects.parse_spec`); a diagnosis that kept no file, or a missing or bad file,
     is a one-line UsageError."""
     if doc.get("model_used") != "learned":
@@ -270,7 +273,8 @@ def diagnosis_learned(doc: dict, base: Path | str | None = None, spec: str = "di
         path = Path(base) / path
     if not path.is_file():
         raise UsageError(f"robust spec {spec!r}: the diagnosis' learned file {path} does not exist")
-    return fx.parse_spec(f"{fx.Learned.name}:file={path}")
+    on = lrn.get("base") if isinstance(lrn.get("base"), str) else "none"
+    return fx.parse_spec(on) + fx.parse_spec(f"{fx.Learned.name}:file={path}")
 
 
 def diagnosis_draws(doc: dict, n: int, seed: int, spec: str = "diagnosis",
@@ -284,10 +288,12 @@ def diagnosis_draws(doc: dict, n: int, seed: int, spec: str = "diagnosis",
     know is refused with a one-line error.  A diagnosis with no effects
     (verdict ``none``) gives the nominal simulator.
 
-    The learned effect a diagnosis used (:func:`diagnosis_learned`; ``base``: the folder its
-    relative file is read against) is added to every draw, unchanged: it has no magnitude to
-    draw, and it draws its readings from the simulator's random stream, which every configuration
-    shares.  It takes nothing from the draws' random numbers, so the library part of the draws is
+    The learned model a diagnosis used (:func:`diagnosis_learned`; ``base``: the folder its
+    relative file is read against) is added to every draw, unchanged: the learned effect, and the
+    effects of its base that the draw does not already hold (a partial library fit the residual was
+    fitted on top of; not an effect the diagnosis named or could not rule out, which are drawn).
+    The learned effect has no magnitude to draw; it draws its readings from the simulator's
+    random stream, which every configuration shares.  It takes nothing from the draws' random numbers, so the library part of the draws is
     the same with it or without it (a diagnosis with no learned effect gives exactly the draws it
     gave before).  Draws that come out identical (no fitted magnitude with an uncertainty) are
     evaluated once (:class:`RobustFitness`).
@@ -315,7 +321,7 @@ def diagnosis_draws(doc: dict, n: int, seed: int, spec: str = "diagnosis",
     tied = [t for t in (doc.get("ambiguous_with") or []) if isinstance(t, str) and t in fx.EFFECTS
             and t not in names and t in BLIND_MAGNITUDES]
     tied = list(dict.fromkeys(tied))
-    extra = diagnosis_learned(doc, base, spec)
+    extra = tuple(e for e in diagnosis_learned(doc, base, spec) if e.name not in names and e.name not in tied)
     rng = np.random.default_rng([int(seed), 0xD1A6, n])
     out = []
     for _ in range(n):

@@ -50,6 +50,17 @@ def test_draws_carry_the_learned_effect_on_top_of_the_same_library_draws(tmp_pat
     assert path.exists()
 
 
+def test_the_learned_base_rides_along_unless_the_draw_holds_that_effect(tmp_path):
+    learned_file(tmp_path)
+    doc = {**UNEXPLAINED, "learned": {"file": "fit.npz", "base": "latency:latency_s=0.2;noise:sigma_m=0.03"}}
+    draws = robust.diagnosis_draws(doc, 3, 4, base=tmp_path)
+    lib = robust.diagnosis_draws({**doc, "model_used": "library"}, 3, 4)
+    for c, plain in zip(draws, lib):
+        # the fitted noise is drawn (not the base's 0.03); the base's latency, fixed, and the learned effect added
+        assert c[:1] == plain and c[1] == fx.CommandLatency(latency_s=0.2) and isinstance(c[2], fx.Learned)
+        assert len(c) == 3
+
+
 def test_without_a_learned_fit_the_draws_are_those_of_the_library_part(tmp_path):
     learned_file(tmp_path)
     lib = {k: v for k, v in UNEXPLAINED.items() if k not in ("learned", "model_used")}
@@ -112,7 +123,8 @@ def test_evolution_with_learned_draws_runs_and_one_seed_fixes_it(tmp_path):
 def test_tiny_experiment_carries_the_learned_fit_into_the_diagnosis_draws(tmp_path, monkeypatch):
     fit = learned_file(tmp_path / "src")
     canned = {**{k: v for k, v in UNEXPLAINED.items() if k != "learned"},
-              "learned_npz": base64.b64encode(fit.read_bytes()).decode("ascii"), "seconds": 0.0}
+              "learned_npz": base64.b64encode(fit.read_bytes()).decode("ascii"), "learned_base": "latency:latency_s=0.2",
+              "seconds": 0.0}
     rt, doc, tasks = run_tiny_experiment(tmp_path, monkeypatch, "--realities", "g0-single", "--cache",
                                          str(tmp_path / "cache"), diagnosis=canned)
     kept = tmp_path / "cache" / f"learned_{__import__('hashlib').sha256(fit.read_bytes()).hexdigest()[:16]}.npz"
@@ -122,7 +134,8 @@ def test_tiny_experiment_carries_the_learned_fit_into_the_diagnosis_draws(tmp_pa
     assert d["learned"]["file"] == str(kept.resolve()) and "learned_npz" not in d
     confs = tasks["robust-diagnosis"]["configurations"]
     assert len(confs) == 2 and all(c[-1] == {"effect": "learned", "file": str(kept.resolve())} for c in confs)
-    assert all(c[0]["effect"] == "noise" for c in confs)
+    assert all(c[0]["effect"] == "noise" and c[1] == {"effect": "latency", "latency_s": 0.2} for c in confs)
+    assert d["learned"]["base"] == "latency:latency_s=0.2"
     assert tasks["corrected"]["sim_spec"] == UNEXPLAINED["spec"]      # the corrected set: the library part only
     cell = doc["table"][-1]["cells"]["g0-single"]
     assert doc["table"][-1]["method"] == "robust-diagnosis" and 0 <= cell["survived"] <= cell["tests"] == 10

@@ -33,7 +33,8 @@ def register(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robust", metavar="SPEC", default=None,
                    help="evaluate every individual across a set of simulator configurations: "
                         "grid:EFFECT:param=a|b|c;..., random:N:EFFECT:param=lo..hi;... or DIAGNOSIS.json[:N] "
-                        "(docs/robust.md)")
+                        "(N draws of the fitted magnitudes; a diagnosis that used a learned effect adds its "
+                        "file, relative to the diagnosis, to every draw) (docs/robust.md)")
     p.add_argument("--robust-rule", metavar="RULE", default=None,
                    help="with --robust: aggregate the configurations' fitness by mean, worst or qP "
                         "(default: q0.25: good in 3 of 4 configurations)")
