@@ -326,3 +326,29 @@ def test_a_neighbour_heard_only_when_nearer_is_not_drawn_when_farther(tmp_path):
         farther, nearer = other - S > learn.SELF_TOL_M, S - other > learn.SELF_TOL_M
         assert sens[cells[farther], mode].mean() < 0.008
         assert 0.09 < sens[cells[nearer], mode].mean() < 0.16         # p / 2 = 0.125
+
+
+def test_offsets_that_are_only_the_pose_noise_are_not_kept(tmp_path):
+    """gprobot's own simulator with a dead sonar: every healthy reading is the simulator's,
+    so the only offsets about the own source are what the pose noise does to a cone's
+    minimum, and noise.  Kept, they shifted readings by a few mm where a controller compares
+    two sonars (a robot square in the corridor: a tie), and a training run that the reality
+    and the base end at 57 s ran to 107 s.  Offsets beyond the null's and their errors, with
+    one reading per second of a log counted as independent, only:
+    (almost) none here; before, most cells had one."""
+    from gprobot.gap import recorder
+    d = tmp_path / "logs"
+    recorder.record(PROGS, fx_mod.parse_spec("dead_sonar:sonar=12"), 2, d, seed=10, time_limit_s=60.0)
+    ls = replay.load_logs([d])
+    train, _, _ = diagnosis.split_runs(ls)
+    tables, _ = learn.fit(ls, train, (), parts=("sensing",), pose_sigma=(0.005, 0.0087))
+    nq = learn.N_QUANTILES
+    sens = tables["sensing"].reshape(24, -1, L.cell_stride(nq))
+    healthy = np.arange(24) != 11
+    off = sens[healthy][:, :, L.N_MODES]
+    assert np.mean(off != 0.0) < 0.01         # (0.75 before, up to 12.5 mm)
+    # and the closed loop of the training runs is no farther from their logs than the base's
+    fx1 = learn._fx_with(fx_mod.pack(()), tables)
+    b0 = replay.behaviour(ls, fx_mod.pack(()), train)
+    b1 = replay.behaviour(ls, fx1, train)
+    assert np.all(np.abs(b1.sim_survival_s - b1.log_survival_s) <= np.abs(b0.sim_survival_s - b0.log_survival_s))

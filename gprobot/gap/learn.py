@@ -55,6 +55,12 @@ MIN_SEEN = 10                 # readings where a source can be seen before its s
 MARGIN_SE = 2.0
 EFFICIENCY_MIN = 0.5          # a neighbour's share is divided by at most 1 / this for echoes the pose noise hides
 MOTION_Z = 3.0                # a cell's mean residual motion is kept when |mean| > z * its s.e.
+#: a sensing cell's median offset about its source is kept on the same rule: when, less the
+#: offset the pose noise alone gives there (the null's), it is beyond this many standard errors
+OFFSET_Z = MOTION_Z
+#: ... counting one reading per this many periods of a log: a sonar's consecutive readings see the
+#: same wall from nearly the same pose and are not independent (the replay's window, 1 s)
+OFFSET_BLOCK = replay.HORIZON
 #: closed-loop re-runs of each held-out case under the learned effect (noise seeds seed..seed+K-1):
 #: the behaviour levels compare their mean with the log (closure's, one number for both)
 BEHAVIOUR_SEEDS = closure.BEHAVIOUR_SEEDS
@@ -201,6 +207,18 @@ def _distinguishable(S: np.ndarray) -> np.ndarray:
     return D
 
 
+def _median_se(key: np.ndarray, val: np.ndarray, n_keys: int, nq: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per key: the median of its values (the mean of the two middle of nq quantiles, the
+    offset the tables kept before) and its standard error, 1.2533 sigma / sqrt(n / OFFSET_BLOCK)
+    with sigma from the spread between the 1/8 and 7/8 quantiles (2.30 sigma for a normal
+    law); inf where a key has fewer than 2 values."""
+    cnt, q = _group_quantiles(key, val, n_keys, nq)
+    med = 0.5 * (q[:, nq // 2 - 1] + q[:, nq // 2])
+    _, spread = _iqr(key, val, n_keys)
+    se = np.where(cnt >= 2, 1.2533 * (spread / 2.3007) / np.sqrt(np.maximum(cnt, 1) / OFFSET_BLOCK), np.inf)
+    return med, se
+
+
 def _iqr(key: np.ndarray, val: np.ndarray, n_keys: int) -> tuple[np.ndarray, np.ndarray]:
     cnt, q = _group_quantiles(key, val, n_keys, 4)           # levels 1/8, 3/8, 5/8, 7/8
     return cnt, q[:, 3] - q[:, 0]
@@ -240,7 +258,7 @@ def fit_sensing(ls: replay.LogSet, rows: np.ndarray, base_fx: np.ndarray, tables
         rng = np.random.default_rng([seed, 0x1EA2])
         P = ls.poses[rows] + rng.normal(size=(len(rows), 3)) * np.array([pose_sigma[0], pose_sigma[0], pose_sigma[1]])
         S_null = replay.predict_sonar_at(ls, base_fx, rows, P)
-        mode_n, _ = _sources(S, S_null, maxr)
+        mode_n, resid_n = _sources(S, S_null, maxr)
         # ... and how often a neighbour's echo is still told as that neighbour's under the pose
         # noise (a reading of neighbour i+o at the pose, against the simulator at the noisy pose)
         seen_n = _distinguishable(S_null).reshape(-1, L.N_MODES)
@@ -340,8 +358,19 @@ def fit_sensing(ls: replay.LogSet, rows: np.ndarray, base_fx: np.ndarray, tables
         other = other / np.maximum(other.sum(axis=1, keepdims=True), 1.0)      # shares of seen sources may sum > 1
         probs_lev = np.concatenate([1.0 - other.sum(axis=1, keepdims=True), other], axis=1)
         near = m_lev < L.MODE_ABS
-        _, qr = _group_quantiles(key[near], res_flat[near], nk, nq)
-        med = 0.5 * (qr[:, nq // 2 - 1] + qr[:, nq // 2])
+        med, med_se = _median_se(key[near], res_flat[near], nk, nq)
+        if null:
+            # the offset the pose noise alone gives (the minimum over a cone at a noisy pose is
+            # biased) is not the reality's: taken off, and what is left is kept only where it
+            # stands out of both medians' errors.  Else every cell's few-mm offset shifts the
+            # readings a controller compares: on gprobot's dead sonar, offsets of -3 and -2.7 mm
+            # on sonars 9 and 16 broke the tie of a robot square in the corridor, and a training
+            # run that the reality and the base end at 57 s ran to 107 s
+            near_n = mn < L.MODE_ABS
+            med_n, se_n = _median_se(key[near_n], resid_n.ravel()[near_n], nk, nq)
+            med = med - med_n
+            med_se = np.sqrt(med_se ** 2 + se_n ** 2)
+        med = np.where(np.abs(med) > OFFSET_Z * med_se, med, 0.0)
         qr = np.repeat(med[:, None], nq, axis=1)
         ab = m_lev == L.MODE_ABS
         na, qa = _group_quantiles(key[ab], L_flat[ab], nk, nq)
