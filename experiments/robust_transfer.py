@@ -296,7 +296,9 @@ def summarise(reals: list[dict], diags: dict, runs: dict, st: dict) -> dict:
     for m in METHODS[1:]:
         d = [(by[m]["cells"][r["key"]]["survived"] - nom["cells"][r["key"]]["survived"]) / nom["cells"][r["key"]]["tests"]
              for r in reals]
-        across[m] = {"mean_difference_in_survival_share": float(np.mean(d)), "paired_permutation_p": _common.paired_p(d),
+        # (one reality, e.g. --realities KEY: no test across realities)
+        across[m] = {"mean_difference_in_survival_share": float(np.mean(d)),
+                     "paired_permutation_p": _common.paired_p(d) if len(d) > 1 else None,
                      "realities_better": int(sum(x > 0 for x in d)), "realities_worse": int(sum(x < 0 for x in d))}
     out = {"table": table, "per_reality": tests, "across_realities": across}
     if st.get("validate"):
@@ -596,6 +598,10 @@ def main(argv=None) -> int:
     ap.add_argument("--realities", default=None, metavar="KEY,KEY",
                     help="run in these pseudo-realities only (e.g. g2-outside,f2-outside; default: all); the "
                          "nominal runs are then tested in these only, so their tasks are not those of a full run")
+    ap.add_argument("--only-seeds", default=None, metavar="S,S",
+                    help="run the GP tasks of these GP seeds only, in this order, one at a time and inline (e.g. "
+                         "108,107,106) into --cache, and write nothing: a share of a run for a second process (each "
+                         "task looks in the cache just before it runs); the run without it then summarises")
     ap.add_argument("--merge", type=Path, nargs=2, default=None, metavar=("BASE.json", "PART.json"),
                     help="no runs: BASE's results with PART's cells put in for the robust sets and realities PART "
                          "ran (same seeds; e.g. a --realities rerun), statistics recomputed; writes "
@@ -735,6 +741,16 @@ def main(argv=None) -> int:
                            "configurations": [[{"effect": e.name, **e.magnitudes()} for e in c] for c in draws],
                            "test_in": [r], **rposes})
             keys.append(("robust-diagnosis", r["key"], s))
+    if a.only_seeds:                  # a share of the run (another process runs the rest into the same cache)
+        only = [int(x) for x in a.only_seeds.split(",") if x.strip()]
+        if not set(only) <= set(gp_seeds):
+            ap.error(f"--only-seeds takes GP seeds of this run ({gp_seeds[0]}-{gp_seeds[-1]}), got {a.only_seeds!r}")
+        for s in only:                # one task at a time, in the order given: each looks in the cache just before
+            for t in (t for t in etasks if t["gp_seed"] == s):      # it runs, so two processes can share a list
+                runner.run_tasks(task, [t], cache=cache, desc=f"GP run {t['method']} {s}", unit="run",
+                                 scheduler="inline", workers=1)
+        print(f"ran GP seeds {only} into {cache}; rerun without --only-seeds to summarise")
+        return 0
     eres = runner.run_tasks(task, etasks, cache=cache, desc="GP runs", unit="run", scheduler=scheduler,
                             workers=a.workers, weight=lambda t: 1 if t["configurations"] is None else len(t["configurations"]))
     elapsed = time.perf_counter() - t0
@@ -802,7 +818,7 @@ def table_markdown(doc: dict) -> str:
     lines.append("|---|---|---|---|")
     for m, v in doc["across_realities"].items():
         lines.append(f"| {m} | {v['mean_difference_in_survival_share']:+.3f} | {v['realities_better']} / "
-                     f"{v['realities_worse']} | {v['paired_permutation_p']:.3g} |")
+                     f"{v['realities_worse']} | {'-' if v['paired_permutation_p'] is None else format(v['paired_permutation_p'], '.3g')} |")
     if doc.get("selection"):
         lines.append("")
         lines.append("| controller set | champion: survived, pairs >= 8/10 | best-of-run: survived, pairs >= 8/10 | "

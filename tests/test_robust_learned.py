@@ -162,3 +162,24 @@ def test_merge_of_a_run_with_itself_keeps_its_statistics_and_a_part_replaces_its
     assert rep["old"] == old["cells"]["f0-single"] and 0 <= rep["paired_p_new_vs_old"] <= 1
     assert out["pairs"]["robust-diagnosis"]["pairs"] == 4
     assert "new vs old" in rt.merge_markdown(out)
+
+
+def test_only_seeds_runs_a_share_into_the_cache_that_the_full_run_then_reuses(tmp_path, monkeypatch):
+    import numba
+    from _robust_util import CANNED_DIAGNOSIS, experiment
+    rt = experiment()
+    monkeypatch.setenv("NUMBA_NUM_THREADS", str(numba.config.NUMBA_NUM_THREADS))
+    monkeypatch.setattr(rt, "diagnose_task", lambda t: dict(CANNED_DIAGNOSIS))
+    ran = []
+    real_task = rt.evolve_task
+    monkeypatch.setattr(rt, "evolve_task", lambda t: (ran.append(t["gp_seed"]), real_task(t))[1])
+    args = ["--tiny", "--out", str(tmp_path), "--workers", "1", "--seeds", "2", "--sets", "robust-diagnosis"]
+    with pytest.raises(SystemExit) as bad:
+        rt.main(args + ["--only-seeds", "999"])
+    assert bad.value.code == 2
+    assert rt.main(args + ["--only-seeds", "102"]) == 0
+    assert set(ran) == {102} and not (tmp_path / "robust_transfer_quick.json").exists()
+    n102 = len(ran)
+    assert rt.main(args) == 0                          # seed 102 from the cache, 101 run now
+    assert ran.count(102) == n102 and ran.count(101) == n102
+    assert (tmp_path / "robust_transfer_quick.json").exists()
