@@ -352,3 +352,34 @@ def test_offsets_that_are_only_the_pose_noise_are_not_kept(tmp_path):
     b0 = replay.behaviour(ls, fx_mod.pack(()), train)
     b1 = replay.behaviour(ls, fx1, train)
     assert np.all(np.abs(b1.sim_survival_s - b1.log_survival_s) <= np.abs(b0.sim_survival_s - b0.log_survival_s))
+
+
+def test_side_lobe_echoes_off_every_source_are_drawn(tmp_path):
+    """gprobot's side lobes (an echo from one ray 30 deg off the axis, nearer than the cone's,
+    at p = 0.3 per ping) shorten readings by amounts that match no neighbour's reading.  One
+    10-30 cm short was counted as the own source, with the cell's median offset, so the model
+    drew such readings at a third of the logs' rate; they are off every source now (per cell
+    an absolute value or the own reading plus a jump), and drawn at the logs' rate."""
+    from gprobot.gap import recorder
+    d = tmp_path / "logs"
+    recorder.record(PROGS, fx_mod.parse_spec("side_lobe"), 2, d, seed=11, time_limit_s=60.0)
+    ls = replay.load_logs([d])
+    train, _, _ = diagnosis.split_runs(ls)
+    tables, _ = learn.fit(ls, train, (), parts=("sensing",), pose_sigma=(0.005, 0.0087))
+    rows = ls.rows(train)
+    S = replay.predict_sonar(ls, fx_mod.pack(()), rows)
+    fx1 = learn._fx_with(fx_mod.pack(()), tables)
+    cells = np.empty(S.shape, dtype=np.int64)
+    learn._cells(ls.world.arrays, np.ascontiguousarray(ls.poses[rows]), np.ascontiguousarray(S),
+                 kernel.ray_table(ls.bearings, ls.rp, fx_mod.pack(())), ls.rp[kernel.RP_RADIUS],
+                 ls.rp[kernel.RP_MAX_TR], fx1, cells)
+    rng = np.random.default_rng(0)
+    U = rng.uniform(size=S.shape + (2,))
+    drawn = np.array([[L.draw_reading(fx1, S[k], i, cells[k, i], U[k, i, 0], U[k, i, 1]) for i in range(24)]
+                      for k in range(len(rows))])
+
+    def short(R):
+        return np.mean((S - R > 0.10) & (S - R <= 0.30))
+    logged = short(ls.sonar[rows])
+    assert logged > 0.02                                   # the side lobes show (0.0007 without them)
+    assert 0.7 * logged < short(drawn) < 1.3 * logged

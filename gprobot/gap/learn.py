@@ -40,11 +40,12 @@ NEIGHBOUR_MARGIN_M = 0.10     # a neighbour "sees much nearer" when shorter by t
 NEIGHBOUR_BINS = 5
 N_QUANTILES = 16
 #: a reading within this of its own simulated reading comes from it; within NB_TOL of a
-#: neighbour's (and not its own), from that neighbour; beyond ABS_FROM of every source,
-#: an absolute value (dead sonar, lost echo)
+#: neighbour's (and not its own), from that neighbour; else it is off every source (per cell:
+#: an absolute value - dead sonar, lost echo - or its own reading plus a jump).  Before, only
+#: beyond 0.30 m of its own: one 0.10-0.30 m off was the own source, with the cell's median
+#: offset, and gprobot's side lobes put 5.3 % of all readings there (0.07 % without them)
 SELF_TOL_M = 0.10
 NB_TOL_M = 0.05
-ABS_FROM_M = 0.30
 MIN_CELL = 40                 # samples a cell needs before it stands on its own (else backs off)
 MIN_MOTION_CELL = 100
 PERSIST_RATIO = 3.0           # a source that repeats this many times more often than chance follows the place
@@ -175,8 +176,9 @@ def _group_quantiles(key: np.ndarray, val: np.ndarray, n_keys: int, nq: int) -> 
 
 
 def _sources(Lg: np.ndarray, S: np.ndarray, maxr: float) -> tuple[np.ndarray, np.ndarray]:
-    """The source of each reading (0 self, 1-4 a neighbour, 5 far from every source) and its
-    residual about the source (about its own reading for 5)."""
+    """The source of each reading (0 self, 1-4 a neighbour, 5 off every source: beyond
+    SELF_TOL_M of its own reading and NB_TOL_M of every neighbour's) and its residual about
+    the source (about its own reading for 5)."""
     ns = S.shape[1]
     idx = np.arange(ns)
     E = np.stack([Lg - S[:, (idx + o) % ns] for o in L.MODE_OFFSETS], axis=0)     # (5, n, 24)
@@ -186,7 +188,7 @@ def _sources(Lg: np.ndarray, S: np.ndarray, maxr: float) -> tuple[np.ndarray, np
     nb = 1 + np.argmin(a[1:], axis=0)
     nb_err = np.take_along_axis(a, nb[None], axis=0)[0]
     mode = np.full(Lg.shape, L.MODE_ABS, dtype=np.int64)
-    mode[a[0] <= ABS_FROM_M] = 0
+    mode[a[0] <= SELF_TOL_M] = 0
     from_nb = (a[0] > SELF_TOL_M) & (nb_err <= NB_TOL_M)
     mode[from_nb] = nb[from_nb]
     resid = np.take_along_axis(E, np.minimum(mode, 4)[None], axis=0)[0]
@@ -231,6 +233,8 @@ def fit_sensing(ls: replay.LogSet, rows: np.ndarray, base_fx: np.ndarray, tables
     Each reading is given a source (:func:`_sources`).  One far from every source is an
     *absolute* value (a dead sonar, a lost echo) or its own reading plus a *jump* (the
     nearest ray lost, a farther one heard): per cell, whichever of the two spreads less.
+    Off every source means beyond SELF_TOL_M of its own reading (a side lobe's nearer echo
+    10-30 cm short is one too).
     The residual about a source is kept as the cell's median offset only: the white
     range noise is the library's ``noise`` effect, and the rest of the spread follows the
     geometry (a cone sampled differently, pose noise), so drawing it at random would
