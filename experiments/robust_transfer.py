@@ -505,7 +505,8 @@ def compare_markdown(out: dict, a: str, b: str) -> str:
 
 def merge_runs(base: dict, part: dict) -> dict:
     """``base`` (a finished run) with the cells of ``part`` (a rerun of some robust sets in some
-    realities, same GP seeds and test seed) put in, and the statistics recomputed from the per-run counts.
+    realities, same test seed, BASE's GP seeds or their first K: BASE is then cut to those) put in, and
+    the statistics recomputed from the per-run counts.
 
     The table, per-reality and across-reality tests are :func:`summarise`'s (the champion/best-of-run
     selection is left out: it needs both programs' tests).  ``replaced`` gives, per reality rerun, the
@@ -514,17 +515,21 @@ def merge_runs(base: dict, part: dict) -> dict:
     ``pairs`` the share of (reality, run) pairs passing >= 8/10 per set with its Wilson interval."""
     global METHODS
     st = dict(base["settings"])
-    if part["settings"]["gp_seeds"] != st["gp_seeds"] or part["settings"]["seed"] != st["seed"]:
-        raise SystemExit("--merge: the two runs have different GP seeds or seeds")
-    new = {row["method"]: row["cells"] for row in part["table"] if row["method"] in ROBUST}
-    pdiag = {r["key"]: r["diagnosis"] for r in part["realities"]}
-    reals = [{**r, "diagnosis": pdiag.get(r["key"], r["diagnosis"])} for r in base["realities"]]
-    old = {row["method"]: row["cells"] for row in base["table"]}
-    METHODS = tuple(old)
-    seeds = range(st["seeds"])
+    n = len(part["settings"]["gp_seeds"])
+    if part["settings"]["gp_seeds"] != st["gp_seeds"][:n] or part["settings"]["seed"] != st["seed"]:
+        raise SystemExit("--merge: PART's GP seeds must be BASE's (or their first K) with the same --seed")
+    st.update({"seeds": n, "gp_seeds": st["gp_seeds"][:n]})
 
     def tests(k: int) -> list[bool]:
         return [True] * k + [False] * (TEST_RUNS - k)
+    new = {row["method"]: row["cells"] for row in part["table"] if row["method"] in ROBUST}
+    pdiag = {r["key"]: r["diagnosis"] for r in part["realities"]}
+    reals = [{**r, "diagnosis": pdiag.get(r["key"], r["diagnosis"])} for r in base["realities"]]
+    # BASE on PART's seeds (all of them, or the first K): its cells recomputed from those runs
+    old = {row["method"]: {k: cell([tests(x) for x in c["per_run_survived"][:n]]) for k, c in row["cells"].items()}
+           for row in base["table"]}
+    METHODS = tuple(old)
+    seeds = range(n)
     cells = {m: {k: (new[m][k] if k in new.get(m, {}) else c) for k, c in cs.items()} for m, cs in old.items()}
     runs = {(m, k, s): {"tests": {k: tests(c["per_run_survived"][s])}} for m, cs in cells.items()
             for k, c in cs.items() for s in seeds}

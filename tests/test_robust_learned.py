@@ -162,6 +162,9 @@ def test_merge_of_a_run_with_itself_keeps_its_statistics_and_a_part_replaces_its
     assert rep["old"] == old["cells"]["f0-single"] and 0 <= rep["paired_p_new_vs_old"] <= 1
     assert out["pairs"]["robust-diagnosis"]["pairs"] == 4
     assert "new vs old" in rt.merge_markdown(out)
+    part["settings"] = {**part["settings"], "gp_seeds": [102]}        # not BASE's first seeds
+    with pytest.raises(SystemExit, match="first K"):
+        rt.merge_runs(doc, part)
 
 
 def test_only_seeds_runs_a_share_into_the_cache_that_the_full_run_then_reuses(tmp_path, monkeypatch):
