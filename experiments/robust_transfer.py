@@ -505,7 +505,7 @@ def compare_markdown(out: dict, a: str, b: str) -> str:
 
 def merge_runs(base: dict, part: dict) -> dict:
     """``base`` (a finished run) with the cells of ``part`` (a rerun of some robust sets in some
-    realities, same test seed, BASE's GP seeds or their first K: BASE is then cut to those) put in, and
+    realities, same test seed, some or all of BASE's GP seeds: BASE is then cut to those) put in, and
     the statistics recomputed from the per-run counts.
 
     The table, per-reality and across-reality tests are :func:`summarise`'s (the champion/best-of-run
@@ -515,18 +515,20 @@ def merge_runs(base: dict, part: dict) -> dict:
     ``pairs`` the share of (reality, run) pairs passing >= 8/10 per set with its Wilson interval."""
     global METHODS
     st = dict(base["settings"])
-    n = len(part["settings"]["gp_seeds"])
-    if part["settings"]["gp_seeds"] != st["gp_seeds"][:n] or part["settings"]["seed"] != st["seed"]:
-        raise SystemExit("--merge: PART's GP seeds must be BASE's (or their first K) with the same --seed")
-    st.update({"seeds": n, "gp_seeds": st["gp_seeds"][:n]})
+    pseeds = part["settings"]["gp_seeds"]
+    if not set(pseeds) <= set(st["gp_seeds"]) or part["settings"]["seed"] != st["seed"]:
+        raise SystemExit("--merge: PART's GP seeds must be some of BASE's, with the same --seed")
+    at = [st["gp_seeds"].index(x) for x in pseeds]           # BASE's runs of PART's seeds, in PART's order
+    n = len(pseeds)
+    st.update({"seeds": n, "gp_seeds": list(pseeds)})
 
     def tests(k: int) -> list[bool]:
         return [True] * k + [False] * (TEST_RUNS - k)
     new = {row["method"]: row["cells"] for row in part["table"] if row["method"] in ROBUST}
     pdiag = {r["key"]: r["diagnosis"] for r in part["realities"]}
     reals = [{**r, "diagnosis": pdiag.get(r["key"], r["diagnosis"])} for r in base["realities"]]
-    # BASE on PART's seeds (all of them, or the first K): its cells recomputed from those runs
-    old = {row["method"]: {k: cell([tests(x) for x in c["per_run_survived"][:n]]) for k, c in row["cells"].items()}
+    # BASE on PART's seeds: its cells recomputed from those runs
+    old = {row["method"]: {k: cell([tests(c["per_run_survived"][i]) for i in at]) for k, c in row["cells"].items()}
            for row in base["table"]}
     METHODS = tuple(old)
     seeds = range(n)
@@ -604,9 +606,9 @@ def main(argv=None) -> int:
                     help="run in these pseudo-realities only (e.g. g2-outside,f2-outside; default: all); the "
                          "nominal runs are then tested in these only, so their tasks are not those of a full run")
     ap.add_argument("--only-seeds", default=None, metavar="S,S",
-                    help="run the GP tasks of these GP seeds only, in this order, one at a time and inline (e.g. "
-                         "108,107,106) into --cache, and write nothing: a share of a run for a second process (each "
-                         "task looks in the cache just before it runs); the run without it then summarises")
+                    help="only these of the run's GP seeds (e.g. 108,107,106): their GP tasks run in this order, one "
+                         "at a time and inline, each looking in --cache just before it runs (so a second process can "
+                         "share the cache with another order), then the results on these seeds are summarised")
     ap.add_argument("--merge", type=Path, nargs=2, default=None, metavar=("BASE.json", "PART.json"),
                     help="no runs: BASE's results with PART's cells put in for the robust sets and realities PART "
                          "ran (same seeds; e.g. a --realities rerun), statistics recomputed; writes "
@@ -697,6 +699,13 @@ def main(argv=None) -> int:
                      f"got {a.realities!r}")
         reals = [r for r in reals if r["key"] in chosen_r]
     gp_seeds = [a.seed * 100 + k + 1 for k in range(st["seeds"])]
+    order = None
+    if a.only_seeds:                  # a share of the run's seeds (another process may run others into the cache)
+        order = list(dict.fromkeys(int(x) for x in a.only_seeds.split(",") if x.strip()))
+        if not order or not set(order) <= set(gp_seeds):
+            ap.error(f"--only-seeds takes GP seeds of this run ({gp_seeds[0]}-{gp_seeds[-1]}), got {a.only_seeds!r}")
+        gp_seeds = sorted(order)
+        st["seeds"] = len(gp_seeds)
     test_seed = a.seed * 1000 + 17
     name = "robust_transfer_quick" if size in ("tiny", "quick") else "robust_transfer"
     cache = a.cache or Path(a.out if size == "tiny" else _common.ROOT / "runs") / \
@@ -746,16 +755,11 @@ def main(argv=None) -> int:
                            "configurations": [[{"effect": e.name, **e.magnitudes()} for e in c] for c in draws],
                            "test_in": [r], **rposes})
             keys.append(("robust-diagnosis", r["key"], s))
-    if a.only_seeds:                  # a share of the run (another process runs the rest into the same cache)
-        only = [int(x) for x in a.only_seeds.split(",") if x.strip()]
-        if not set(only) <= set(gp_seeds):
-            ap.error(f"--only-seeds takes GP seeds of this run ({gp_seeds[0]}-{gp_seeds[-1]}), got {a.only_seeds!r}")
-        for s in only:                # one task at a time, in the order given: each looks in the cache just before
-            for t in (t for t in etasks if t["gp_seed"] == s):      # it runs, so two processes can share a list
+    if order is not None:             # one task at a time, in the order given: each looks in the cache just
+        for s in order:               # before it runs, so two processes can share a cache and a list
+            for t in (t for t in etasks if t["gp_seed"] == s):
                 runner.run_tasks(task, [t], cache=cache, desc=f"GP run {t['method']} {s}", unit="run",
                                  scheduler="inline", workers=1)
-        print(f"ran GP seeds {only} into {cache}; rerun without --only-seeds to summarise")
-        return 0
     eres = runner.run_tasks(task, etasks, cache=cache, desc="GP runs", unit="run", scheduler=scheduler,
                             workers=a.workers, weight=lambda t: 1 if t["configurations"] is None else len(t["configurations"]))
     elapsed = time.perf_counter() - t0

@@ -162,8 +162,8 @@ def test_merge_of_a_run_with_itself_keeps_its_statistics_and_a_part_replaces_its
     assert rep["old"] == old["cells"]["f0-single"] and 0 <= rep["paired_p_new_vs_old"] <= 1
     assert out["pairs"]["robust-diagnosis"]["pairs"] == 4
     assert "new vs old" in rt.merge_markdown(out)
-    part["settings"] = {**part["settings"], "gp_seeds": [102]}        # not BASE's first seeds
-    with pytest.raises(SystemExit, match="first K"):
+    part["settings"] = {**part["settings"], "gp_seeds": [999]}        # not one of BASE's seeds
+    with pytest.raises(SystemExit, match="some of BASE"):
         rt.merge_runs(doc, part)
 
 
@@ -181,8 +181,16 @@ def test_only_seeds_runs_a_share_into_the_cache_that_the_full_run_then_reuses(tm
         rt.main(args + ["--only-seeds", "999"])
     assert bad.value.code == 2
     assert rt.main(args + ["--only-seeds", "102"]) == 0
-    assert set(ran) == {102} and not (tmp_path / "robust_transfer_quick.json").exists()
+    part = json.loads((tmp_path / "robust_transfer_quick.json").read_text())
+    assert set(ran) == {102} and part["settings"]["gp_seeds"] == [102]
     n102 = len(ran)
     assert rt.main(args) == 0                          # seed 102 from the cache, 101 run now
     assert ran.count(102) == n102 and ran.count(101) == n102
-    assert (tmp_path / "robust_transfer_quick.json").exists()
+    full = json.loads((tmp_path / "robust_transfer_quick.json").read_text())
+    # the share's cells are the full run's second run; merged into the full run on seed 102 they are its own
+    for row, prow in zip(full["table"], part["table"]):
+        for k, c in prow["cells"].items():
+            assert c["per_run_survived"] == row["cells"][k]["per_run_survived"][1:]
+    merged = rt.merge_runs(full, part)
+    assert merged["settings"]["gp_seeds"] == [102]
+    assert [r["cells"] for r in merged["table"]] == [r["cells"] for r in part["table"]]
