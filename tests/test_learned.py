@@ -273,6 +273,20 @@ def test_a_learned_dead_sonar_the_controller_reads_is_adopted_and_closes_the_beh
     assert lv["path_distance_m"]["after"] < 0.2 * lv["path_distance_m"]["before"]
 
 
+def _training_cells(ls, train, pose_sigma):
+    """A sensing fit on the training logs, and each training reading's cell in it: ``(tables,
+    rows, S, fx1, cells)`` (S: the nominal simulator's readings at the logged poses)."""
+    tables, _ = learn.fit(ls, train, (), parts=("sensing",), pose_sigma=pose_sigma)
+    rows = ls.rows(train)
+    S = replay.predict_sonar(ls, fx_mod.pack(()), rows)
+    fx1 = learn._fx_with(fx_mod.pack(()), tables)
+    cells = np.empty(S.shape, dtype=np.int64)
+    learn._cells(ls.world.arrays, np.ascontiguousarray(ls.poses[rows]), np.ascontiguousarray(S),
+                 kernel.ray_table(ls.bearings, ls.rp, fx_mod.pack(())), ls.rp[kernel.RP_RADIUS],
+                 ls.rp[kernel.RP_MAX_TR], fx1, cells)
+    return tables, rows, S, fx1, cells
+
+
 def test_crosstalk_share_is_read_where_it_shows_and_per_ping_is_not_a_place(tmp_path):
     """gprobot's cross-talk p = 0.4 (sonar i reports sonar i+1's reading, per ping): the
     fitted share of the i+1 source, where a reading from i+1 can be told from the own one,
@@ -285,14 +299,7 @@ def test_crosstalk_share_is_read_where_it_shows_and_per_ping_is_not_a_place(tmp_
     recorder.record(PROGS, fx_mod.parse_spec("crosstalk:p=0.4"), 2, d, seed=9, time_limit_s=60.0)
     ls = replay.load_logs([d])
     train, held, _ = diagnosis.split_runs(ls)
-    tables, _ = learn.fit(ls, train, (), parts=("sensing",), pose_sigma=(0.005, 0.005))
-    rows = ls.rows(train)
-    S = replay.predict_sonar(ls, fx_mod.pack(()), rows)
-    fx1 = learn._fx_with(fx_mod.pack(()), tables)
-    cells = np.empty(S.shape, dtype=np.int64)
-    learn._cells(ls.world.arrays, np.ascontiguousarray(ls.poses[rows]), np.ascontiguousarray(S),
-                 kernel.ray_table(ls.bearings, ls.rp, fx_mod.pack(())), ls.rp[kernel.RP_RADIUS],
-                 ls.rp[kernel.RP_MAX_TR], fx1, cells)
+    tables, rows, S, _, cells = _training_cells(ls, train, (0.005, 0.005))
     sens = tables["sensing"].reshape(-1, L.cell_stride(learn.N_QUANTILES))
     seen = np.abs(np.roll(S, -1, axis=1) - S) > learn.SELF_TOL_M      # sonar i+1 reads otherwise
     p_next = sens[cells[seen], 2]                  # the i+1 source's probability where it shows
@@ -313,13 +320,7 @@ def test_a_neighbour_heard_only_when_nearer_is_not_drawn_when_farther(tmp_path):
     generate(progs, "crosstalk:p=0.25", 2, d, seed=0, time_limit_s=60.0)
     ls = replay.load_logs([d])
     train, _, _ = diagnosis.split_runs(ls)
-    tables, _ = learn.fit(ls, train, (), parts=("sensing",), pose_sigma=(0.005, 0.005))
-    rows = ls.rows(train)
-    S = replay.predict_sonar(ls, fx_mod.pack(()), rows)
-    cells = np.empty(S.shape, dtype=np.int64)
-    learn._cells(ls.world.arrays, np.ascontiguousarray(ls.poses[rows]), np.ascontiguousarray(S),
-                 kernel.ray_table(ls.bearings, ls.rp, fx_mod.pack(())), ls.rp[kernel.RP_RADIUS],
-                 ls.rp[kernel.RP_MAX_TR], learn._fx_with(fx_mod.pack(()), tables), cells)
+    tables, rows, S, _, cells = _training_cells(ls, train, (0.005, 0.005))
     sens = tables["sensing"].reshape(-1, L.cell_stride(learn.N_QUANTILES))
     for mode, offset in ((2, 1), (1, -1)):
         other = np.roll(S, -offset, axis=1)
@@ -358,21 +359,14 @@ def test_side_lobe_echoes_off_every_source_are_drawn(tmp_path):
     """gprobot's side lobes (an echo from one ray 30 deg off the axis, nearer than the cone's,
     at p = 0.3 per ping) shorten readings by amounts that match no neighbour's reading.  One
     10-30 cm short was counted as the own source, with the cell's median offset, so the model
-    drew such readings at a third of the logs' rate; they are off every source now (per cell
+    drew such readings at a fifth of the logs' rate (1.7 % against 8.6 %); they are off every source now (per cell
     an absolute value or the own reading plus a jump), and drawn at the logs' rate."""
     from gprobot.gap import recorder
     d = tmp_path / "logs"
     recorder.record(PROGS, fx_mod.parse_spec("side_lobe"), 2, d, seed=11, time_limit_s=60.0)
     ls = replay.load_logs([d])
     train, _, _ = diagnosis.split_runs(ls)
-    tables, _ = learn.fit(ls, train, (), parts=("sensing",), pose_sigma=(0.005, 0.0087))
-    rows = ls.rows(train)
-    S = replay.predict_sonar(ls, fx_mod.pack(()), rows)
-    fx1 = learn._fx_with(fx_mod.pack(()), tables)
-    cells = np.empty(S.shape, dtype=np.int64)
-    learn._cells(ls.world.arrays, np.ascontiguousarray(ls.poses[rows]), np.ascontiguousarray(S),
-                 kernel.ray_table(ls.bearings, ls.rp, fx_mod.pack(())), ls.rp[kernel.RP_RADIUS],
-                 ls.rp[kernel.RP_MAX_TR], fx1, cells)
+    _, rows, S, fx1, cells = _training_cells(ls, train, (0.005, 0.0087))
     rng = np.random.default_rng(0)
     U = rng.uniform(size=S.shape + (2,))
     drawn = np.array([[L.draw_reading(fx1, S[k], i, cells[k, i], U[k, i, 0], U[k, i, 1]) for i in range(24)]
