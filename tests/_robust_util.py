@@ -49,6 +49,7 @@ def run_tiny_experiment(tmp_path, monkeypatch, *args, diagnosis=None):
     rt = experiment()
     monkeypatch.setenv("NUMBA_NUM_THREADS", str(numba.config.NUMBA_NUM_THREADS))
     canned = CANNED_DIAGNOSIS if diagnosis is None else diagnosis
+    monkeypatch.setattr(rt, "METHODS", rt.METHODS)     # main() and merge_runs() set it: restored after the test
     monkeypatch.setattr(rt, "diagnose_task", lambda t: dict(canned))
     seen = []
     real_task = rt.evolve_task

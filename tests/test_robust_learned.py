@@ -173,6 +173,7 @@ def test_only_seeds_runs_a_share_into_the_cache_that_the_full_run_then_reuses(tm
     rt = experiment()
     monkeypatch.setenv("NUMBA_NUM_THREADS", str(numba.config.NUMBA_NUM_THREADS))
     monkeypatch.setattr(rt, "diagnose_task", lambda t: dict(CANNED_DIAGNOSIS))
+    monkeypatch.setattr(rt, "METHODS", rt.METHODS)     # --sets changes it: restored after the test
     ran = []
     real_task = rt.evolve_task
     monkeypatch.setattr(rt, "evolve_task", lambda t: (ran.append(t["gp_seed"]), real_task(t))[1])
