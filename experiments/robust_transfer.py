@@ -566,7 +566,7 @@ def merge_markdown(doc: dict) -> str:
     for key, v in doc["replaced"].items():
         f = (lambda c: f"{c['survived']}/{c['tests']}, {c['runs_with_8_of_10']}/{len(c['per_run_survived'])}")
         bo, bn = v["runs_better_worse_than_old"], v["runs_better_worse_than_nominal"]
-        lines.append(f"| {key} | {f(v['new'])} | {f(v['old'])} | {f(v['nominal'])} | {bo[0]} / {bo[1]}, "
+        lines.append(f"| {key.replace('|', ', ')} | {f(v['new'])} | {f(v['old'])} | {f(v['nominal'])} | {bo[0]} / {bo[1]}, "
                      f"{v['paired_p_new_vs_old']:.3g} | {bn[0]} / {bn[1]}, {v['paired_p_new_vs_nominal']:.3g}, "
                      f"{v['permutation_p_new_vs_nominal']:.3g} |")
     lines += ["", "| set | (reality, run) pairs >= 8/10 | Wilson 95 % |", "|---|---|---|"]
