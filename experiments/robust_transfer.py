@@ -507,6 +507,31 @@ def compare_markdown(out: dict, a: str, b: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def join_parts(parts: list[dict]) -> dict:
+    """One part from several runs of the same robust sets and realities on disjoint GP seeds (e.g. two
+    sessions' ``--only-seeds`` shares, whose caches are gone): each cell's runs put together in seed
+    order, so :func:`merge_runs` sees one part.  Only the table and the settings are joined (the
+    per-reality statistics are recomputed by the merge); the diagnoses are the first part's."""
+    if len(parts) == 1:
+        return parts[0]
+    seeds = [s for p in parts for s in p["settings"]["gp_seeds"]]
+    if len(set(seeds)) < len(seeds) or len({p["settings"]["seed"] for p in parts}) > 1:
+        raise SystemExit("--merge: the PARTs must hold disjoint GP seeds of one --seed")
+    shape = [{row["method"]: sorted(row["cells"]) for row in p["table"] if row["method"] in ROBUST} for p in parts]
+    if any(x != shape[0] for x in shape):
+        raise SystemExit("--merge: the PARTs must hold the same robust sets in the same realities")
+    order = sorted(seeds)
+    where = {s: (i, p["settings"]["gp_seeds"].index(s)) for i, p in enumerate(parts) for s in p["settings"]["gp_seeds"]}
+    rows = {i: {row["method"]: row["cells"] for row in p["table"]} for i, p in enumerate(parts)}
+
+    def tests(k: int) -> list[bool]:
+        return [True] * k + [False] * (TEST_RUNS - k)
+    table = [{"method": m, "cells": {k: cell([tests(rows[where[s][0]][m][k]["per_run_survived"][where[s][1]])
+                                              for s in order]) for k in keys}} for m, keys in shape[0].items()]
+    return {**parts[0], "settings": {**parts[0]["settings"], "gp_seeds": order, "seeds": len(order)},
+            "table": table, "command": " + ".join(str(p.get("command")) for p in parts)}
+
+
 def merge_runs(base: dict, part: dict) -> dict:
     """``base`` (a finished run) with the cells of ``part`` (a rerun of some robust sets in some
     realities, same test seed, some or all of BASE's GP seeds: BASE is then cut to those) put in, and
@@ -613,10 +638,13 @@ def main(argv=None) -> int:
                     help="only these of the run's GP seeds (e.g. 108,107,106): their GP tasks run in this order, one "
                          "at a time and inline, each looking in --cache just before it runs (so a second process can "
                          "share the cache with another order), then the results on these seeds are summarised")
-    ap.add_argument("--merge", type=Path, nargs=2, default=None, metavar=("BASE.json", "PART.json"),
-                    help="no runs: BASE's results with PART's cells put in for the robust sets and realities PART "
-                         "ran (same seeds; e.g. a --realities rerun), statistics recomputed; writes "
-                         "OUT/<PART stem>_merged.json and _table.md")
+    ap.add_argument("--merge", type=Path, nargs="+", default=None, metavar="JSON",
+                    help="BASE.json PART.json [PART.json ...]: no runs: BASE's results with PART's cells put in for "
+                         "the robust sets and realities PART ran (some or all of BASE's seeds; e.g. a --realities "
+                         "rerun; several PARTs on disjoint seeds are joined first), statistics recomputed; writes "
+                         "OUT/<last PART stem>_merged.json and _table.md (--stem names them)")
+    ap.add_argument("--stem", default=None, metavar="NAME",
+                    help="with --merge: write OUT/NAME.json and OUT/NAME_table.md")
     ap.add_argument("--compare", type=Path, nargs=2, default=None, metavar=("A.json", "B.json"),
                     help="no runs: compare two finished runs of the same seeds set by set (B against A, paired per "
                          "GP run); writes OUT/<B stem>_vs_<A stem>.json and .md")
@@ -643,10 +671,13 @@ def main(argv=None) -> int:
     METHODS = BASE_METHODS[:2] + tuple(m for m in ROBUST if m in chosen) + ((POSE_CONTROL,) if a.pose_control else ())
     if a.merge:
         import json
-        out = merge_runs(*(json.loads(x.read_text()) for x in a.merge))
+        if len(a.merge) < 2:
+            ap.error("--merge takes BASE.json and at least one PART.json")
+        docs = [json.loads(x.read_text()) for x in a.merge]
+        out = merge_runs(docs[0], join_parts(docs[1:]))
         md = merge_markdown(out)
         print(md)
-        stem = f"{a.merge[1].stem}_merged"
+        stem = a.stem or f"{a.merge[-1].stem}_merged"
         _common.write_json(a.out / f"{stem}.json", out)
         (a.out / f"{stem}_table.md").write_text(md)
         return 0

@@ -195,3 +195,33 @@ def test_only_seeds_runs_a_share_into_the_cache_that_the_full_run_then_reuses(tm
     merged = rt.merge_runs(full, part)
     assert merged["settings"]["gp_seeds"] == [102]
     assert [r["cells"] for r in merged["table"]] == [r["cells"] for r in part["table"]]
+
+
+def test_two_shares_on_disjoint_seeds_join_into_the_full_run(tmp_path, monkeypatch):
+    from _robust_util import CANNED_DIAGNOSIS, experiment
+    import numba
+    rt = experiment()
+    monkeypatch.setenv("NUMBA_NUM_THREADS", str(numba.config.NUMBA_NUM_THREADS))
+    monkeypatch.setattr(rt, "diagnose_task", lambda t: dict(CANNED_DIAGNOSIS))
+    monkeypatch.setattr(rt, "METHODS", rt.METHODS)
+    args = ["--tiny", "--workers", "1", "--seeds", "2", "--sets", "robust-diagnosis", "--cache", str(tmp_path / "c")]
+    docs = {}
+    for name, extra in (("full", []), ("s102", ["--only-seeds", "102"]), ("s101", ["--only-seeds", "101"])):
+        out = tmp_path / name
+        assert rt.main(args + ["--out", str(out)] + extra) == 0
+        docs[name] = json.loads((out / "robust_transfer_quick.json").read_text())
+    joined = rt.join_parts([docs["s102"], docs["s101"]])        # either order: cells in seed order
+    assert joined["settings"]["gp_seeds"] == [101, 102]
+    robust_rows = [r for r in docs["full"]["table"] if r["method"] in rt.ROBUST]
+    assert [r["cells"] for r in joined["table"]] == [r["cells"] for r in robust_rows]
+    # the merge of BASE with the joined shares is BASE's own statistics
+    assert rt.merge_runs(docs["full"], joined)["table"] == rt.merge_runs(docs["full"], docs["full"])["table"]
+    with pytest.raises(SystemExit, match="disjoint"):
+        rt.join_parts([docs["s101"], docs["s101"]])
+    # the CLI: BASE and two PARTs, named by --stem
+    assert rt.main(["--merge", str(tmp_path / "full" / "robust_transfer_quick.json"),
+                    str(tmp_path / "s101" / "robust_transfer_quick.json"),
+                    str(tmp_path / "s102" / "robust_transfer_quick.json"),
+                    "--stem", "joined", "--out", str(tmp_path)]) == 0
+    merged = json.loads((tmp_path / "joined.json").read_text())
+    assert merged["settings"]["gp_seeds"] == [101, 102] and (tmp_path / "joined_table.md").exists()
