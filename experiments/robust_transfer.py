@@ -642,9 +642,9 @@ def main(argv=None) -> int:
                     help="BASE.json PART.json [PART.json ...]: no runs: BASE's results with PART's cells put in for "
                          "the robust sets and realities PART ran (some or all of BASE's seeds; e.g. a --realities "
                          "rerun; several PARTs on disjoint seeds are joined first), statistics recomputed; writes "
-                         "OUT/<last PART stem>_merged.json and _table.md (--stem names them)")
+                         "OUT/<last PART stem>_merged.json, _table.md and .png (--stem names them)")
     ap.add_argument("--stem", default=None, metavar="NAME",
-                    help="with --merge: write OUT/NAME.json and OUT/NAME_table.md")
+                    help="with --merge: write OUT/NAME.json, OUT/NAME_table.md and OUT/NAME.png")
     ap.add_argument("--compare", type=Path, nargs=2, default=None, metavar=("A.json", "B.json"),
                     help="no runs: compare two finished runs of the same seeds set by set (B against A, paired per "
                          "GP run); writes OUT/<B stem>_vs_<A stem>.json and .md")
@@ -680,6 +680,7 @@ def main(argv=None) -> int:
         stem = a.stem or f"{a.merge[-1].stem}_merged"
         _common.write_json(a.out / f"{stem}.json", out)
         (a.out / f"{stem}_table.md").write_text(md)
+        figure(out, a.out / f"{stem}.png")
         return 0
     if a.compare:
         import json

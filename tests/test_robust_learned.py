@@ -225,3 +225,4 @@ def test_two_shares_on_disjoint_seeds_join_into_the_full_run(tmp_path, monkeypat
                     "--stem", "joined", "--out", str(tmp_path)]) == 0
     merged = json.loads((tmp_path / "joined.json").read_text())
     assert merged["settings"]["gp_seeds"] == [101, 102] and (tmp_path / "joined_table.md").exists()
+    assert (tmp_path / "joined.png").stat().st_size > 0
