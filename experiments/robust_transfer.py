@@ -507,6 +507,11 @@ def compare_markdown(out: dict, a: str, b: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _tests_of(k: int) -> list[bool]:
+    """A controller's 10 tests from its survival count (the merges keep counts, not the test order)."""
+    return [True] * k + [False] * (TEST_RUNS - k)
+
+
 def join_parts(parts: list[dict]) -> dict:
     """One part from several runs of the same robust sets and realities on disjoint GP seeds (e.g. two
     sessions' ``--only-seeds`` shares, whose caches are gone): each cell's runs put together in seed
@@ -523,10 +528,7 @@ def join_parts(parts: list[dict]) -> dict:
     order = sorted(seeds)
     where = {s: (i, p["settings"]["gp_seeds"].index(s)) for i, p in enumerate(parts) for s in p["settings"]["gp_seeds"]}
     rows = {i: {row["method"]: row["cells"] for row in p["table"]} for i, p in enumerate(parts)}
-
-    def tests(k: int) -> list[bool]:
-        return [True] * k + [False] * (TEST_RUNS - k)
-    table = [{"method": m, "cells": {k: cell([tests(rows[where[s][0]][m][k]["per_run_survived"][where[s][1]])
+    table = [{"method": m, "cells": {k: cell([_tests_of(rows[where[s][0]][m][k]["per_run_survived"][where[s][1]])
                                               for s in order]) for k in keys}} for m, keys in shape[0].items()]
     return {**parts[0], "settings": {**parts[0]["settings"], "gp_seeds": order, "seeds": len(order)},
             "table": table, "command": " + ".join(str(p.get("command")) for p in parts)}
@@ -550,19 +552,16 @@ def merge_runs(base: dict, part: dict) -> dict:
     at = [st["gp_seeds"].index(x) for x in pseeds]           # BASE's runs of PART's seeds, in PART's order
     n = len(pseeds)
     st.update({"seeds": n, "gp_seeds": list(pseeds)})
-
-    def tests(k: int) -> list[bool]:
-        return [True] * k + [False] * (TEST_RUNS - k)
     new = {row["method"]: row["cells"] for row in part["table"] if row["method"] in ROBUST}
     pdiag = {r["key"]: r["diagnosis"] for r in part["realities"]}
     reals = [{**r, "diagnosis": pdiag.get(r["key"], r["diagnosis"])} for r in base["realities"]]
     # BASE on PART's seeds: its cells recomputed from those runs
-    old = {row["method"]: {k: cell([tests(c["per_run_survived"][i]) for i in at]) for k, c in row["cells"].items()}
+    old = {row["method"]: {k: cell([_tests_of(c["per_run_survived"][i]) for i in at]) for k, c in row["cells"].items()}
            for row in base["table"]}
     METHODS = tuple(old)
     seeds = range(n)
     cells = {m: {k: (new[m][k] if k in new.get(m, {}) else c) for k, c in cs.items()} for m, cs in old.items()}
-    runs = {(m, k, s): {"tests": {k: tests(c["per_run_survived"][s])}} for m, cs in cells.items()
+    runs = {(m, k, s): {"tests": {k: _tests_of(c["per_run_survived"][s])}} for m, cs in cells.items()
             for k, c in cs.items() for s in seeds}
     out = summarise(reals, {r["key"]: r["diagnosis"] for r in reals}, runs, {**st, "validate": 0})
     nom = old["nominal"]
