@@ -36,7 +36,10 @@ on the per-reality survival shares (the pseudo-reality is the unit).
     python experiments/robust_transfer.py --validate 10 --seeds 16 --generations 30 --robust-poses all \
         --sets robust-diagnosis --realities g2-outside,f2-outside --only-seeds 101,102,103,106,107,108
     python experiments/robust_transfer.py --merge figures/robust_transfer_g30_all16.json \
-        figures/robust_transfer_g30_all16_learned.json      # figures/robust_transfer_g30_all16_learned*
+        figures/robust_transfer_g30_all16_learned.json      # figures/robust_transfer_g30_all16_learned_merged*
+    python experiments/robust_transfer.py --merge figures/robust_transfer_g30_all16.json \
+        figures/robust_transfer_g30_all16_learned.json figures/robust_transfer_g30_all16_learned_s104-116.json \
+        --stem robust_transfer_g30_all16_learned16_merged  # the 16 seeds (the rest: --only-seeds 104,105,109,...,116)
     python experiments/robust_transfer.py --ceiling figures/robust_transfer_g30.json   # no reality gap
     python experiments/robust_transfer.py                 # the reduced run before champion validation
     python experiments/robust_transfer.py --full          # the size (hours on 2 cores)

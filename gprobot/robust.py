@@ -456,7 +456,6 @@ class RobustFitness:
         self.poses = RobustConfig(poses=RobustConfig.poses if poses is None else poses).poses
         base = fx.parse_spec(base_effects) if isinstance(base_effects, str) else tuple(base_effects)
         world = load_world(world) if isinstance(world, str) else world
-        mb = max(memo_mb_total / len(configurations), MEMO_MB_MIN)
         per_conf = [cases] * len(configurations)
         if self.poses == "per-configuration":
             per_conf = configuration_poses(world, cases, len(configurations), seed)
@@ -466,14 +465,16 @@ class RobustFitness:
         # one Simulator per distinct (effects, start poses): configurations that came out identical (draws
         # from a diagnosis with nothing to draw, e.g. only a learned effect) share it and are evaluated once;
         # every configuration has the same noise seed, so that is exactly what K copies would give
+        # (the memo budget is shared among the simulators actually built)
+        keys = [(merged(base, c), cs if isinstance(cs, (int, np.integer)) else np.asarray(cs).tobytes())
+                for c, cs in zip(configurations.configurations, per_conf)]
+        mb = max(memo_mb_total / len(set(keys)), MEMO_MB_MIN)
         made = {}
         self.simulators = []
-        for c, cs in zip(configurations.configurations, per_conf):
-            effs = merged(base, c)
-            key = (effs, cs if isinstance(cs, (int, np.integer)) else np.asarray(cs).tobytes())
+        for key, cs in zip(keys, per_conf):
             if key not in made:
                 made[key] = Simulator(world, cases=cs, robot=robot or RobotConfig(), sonar=sonar or SonarConfig(),
-                                      effects=effs, fitness=fitness, seed=seed, threads=threads, memo=memo,
+                                      effects=key[0], fitness=fitness, seed=seed, threads=threads, memo=memo,
                                       memo_mb=mb)
             self.simulators.append(made[key])
 
