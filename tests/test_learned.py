@@ -287,6 +287,34 @@ def _training_cells(ls, train, pose_sigma):
     return tables, rows, S, fx1, cells
 
 
+def _drawn_as_logged(ls, train, tables, sigma, seed=1):
+    """The fitted model's readings as the logs have them: drawn at the logged poses moved by
+    the pose noise ``sigma`` (the logged pose is the true one plus the tracker's noise), for
+    comparison, as the logs, with the simulator at the logged poses.  ``(S, logged, drawn)``."""
+    rows = ls.rows(train)
+    f0 = fx_mod.pack(())
+    S = replay.predict_sonar(ls, f0, rows)
+    fx1 = learn._fx_with(f0, tables)
+    rng = np.random.default_rng(seed)
+    P = np.ascontiguousarray(ls.poses[rows] + rng.normal(size=(len(rows), 3)) * np.array([sigma[0], sigma[0], sigma[1]]))
+    S_p = np.ascontiguousarray(replay.predict_sonar_at(ls, f0, rows, P))
+    cells = np.empty(S.shape, dtype=np.int64)
+    learn._cells(ls.world.arrays, P, S_p, kernel.ray_table(ls.bearings, ls.rp, f0), ls.rp[kernel.RP_RADIUS],
+                 ls.rp[kernel.RP_MAX_TR], fx1, cells)
+    U = rng.uniform(size=S.shape + (2,))
+    drawn = np.array([[L.draw_reading(fx1, S_p[k], i, cells[k, i], U[k, i, 0], U[k, i, 1]) for i in range(24)]
+                      for k in range(len(rows))])
+    return S, ls.sonar[rows], drawn
+
+
+def _off_by(S, R, sign, lo=None, hi=None):
+    """Share of readings ``R`` lo..hi (default: 3-10 cm) short (sign -1) or long (+1) of ``S``."""
+    lo = learn.SUB_JUMP_MIN_M if lo is None else lo
+    hi = learn.SELF_TOL_M if hi is None else hi
+    e = sign * (R - S)
+    return float(np.mean((e > lo) & (e <= hi)))
+
+
 def test_crosstalk_share_is_read_where_it_shows_and_per_ping_is_not_a_place(tmp_path):
     """gprobot's cross-talk p = 0.4 (sonar i reports sonar i+1's reading, per ping): the
     fitted share of the i+1 source, where a reading from i+1 can be told from the own one,
@@ -305,7 +333,32 @@ def test_crosstalk_share_is_read_where_it_shows_and_per_ping_is_not_a_place(tmp_
     p_next = sens[cells[seen], 2]                  # the i+1 source's probability where it shows
     assert 0.37 < p_next.mean() < 0.45              # p = 0.4 (0.34 diluted; 0.36 without the pose noise's losses)
     assert np.mean(p_next < 0.2) < 0.03           # diluted cells: few (were 6.5 % of these readings)
-    assert np.mean(sens[cells, -1] > 0.5) < 0.02   # readings from a frozen field: few (were 6 %)
+    # draws from another source than the own reading that come from a frozen field: few (6 % of
+    # all readings fell in cells flagged persistent; 3.8 % now fall in one cell square to a wall,
+    # whose other sources hold 1.4 % of its draws)
+    other = 1.0 - sens[cells, 0]
+    assert np.sum(other * (sens[cells, -1] > 0.5)) / np.sum(other) < 0.02
+
+
+def test_crosstalk_from_a_neighbour_that_reads_nearly_the_same_is_drawn_from_it(tmp_path):
+    """Where sonar i+1 reads only 3-10 cm otherwise, its echoes lie within the own tolerance
+    (0.10 m) and were counted as the own source.  Drawn as the logs have them
+    (:func:`_drawn_as_logged`), the model gave 2.0 % of the readings 3-10 cm short and 1.6 %
+    long, against 5.3 % and 5.2 % in the logs (2.0 % each from the pose noise alone).  A
+    reading 3-10 cm off that lies within 1.5 cm of a neighbour's is now that neighbour's, and
+    its share is counted where the neighbour reads otherwise by 4.5 cm: drawn at the logs'
+    rate, from the neighbour, with no sub-tolerance jumps."""
+    from gprobot.gap import recorder
+    d = tmp_path / "logs"
+    recorder.record(PROGS, fx_mod.parse_spec("crosstalk:p=0.4"), 2, d, seed=9, time_limit_s=60.0)
+    ls = replay.load_logs([d])
+    train, _, _ = diagnosis.split_runs(ls)
+    tables, info = learn.fit(ls, train, (), parts=("sensing",), pose_sigma=recorder.TRACKER_SIGMA)
+    S, logged, drawn = _drawn_as_logged(ls, train, tables, recorder.TRACKER_SIGMA)
+    for sign in (-1, 1):
+        assert _off_by(S, logged, sign) > 0.04
+        assert 0.85 < _off_by(S, drawn, sign) / _off_by(S, logged, sign) < 1.15
+    assert info["sensing"]["sub_jump_share"] < 0.005
 
 
 def test_a_neighbour_heard_only_when_nearer_is_not_drawn_when_farther(tmp_path):
@@ -342,12 +395,14 @@ def test_offsets_that_are_only_the_pose_noise_are_not_kept(tmp_path):
     recorder.record(PROGS, fx_mod.parse_spec("dead_sonar:sonar=12"), 2, d, seed=10, time_limit_s=60.0)
     ls = replay.load_logs([d])
     train, _, _ = diagnosis.split_runs(ls)
-    tables, _ = learn.fit(ls, train, (), parts=("sensing",), pose_sigma=(0.005, 0.0087))
+    tables, info = learn.fit(ls, train, (), parts=("sensing",), pose_sigma=(0.005, 0.0087))
     nq = learn.N_QUANTILES
     sens = tables["sensing"].reshape(24, -1, L.cell_stride(nq))
     healthy = np.arange(24) != 11
     off = sens[healthy][:, :, L.N_MODES]
     assert np.mean(off != 0.0) < 0.01         # (0.75 before, up to 12.5 mm)
+    # nor are 3-10 cm readings beyond the null's (1.5 % short and 1.5 % long here, all pose noise)
+    assert info["sensing"]["sub_jump_cells"] == 0
     # and the closed loop of the training runs is no farther from their logs than the base's
     fx1 = learn._fx_with(fx_mod.pack(()), tables)
     b0 = replay.behaviour(ls, fx_mod.pack(()), train)
@@ -359,21 +414,21 @@ def test_side_lobe_echoes_off_every_source_are_drawn(tmp_path):
     """gprobot's side lobes (an echo from one ray 30 deg off the axis, nearer than the cone's,
     at p = 0.3 per ping) shorten readings by amounts that match no neighbour's reading.  One
     10-30 cm short was counted as the own source, with the cell's median offset, so the model
-    drew such readings at a fifth of the logs' rate (1.7 % against 8.6 %); they are off every source now (per cell
-    an absolute value or the own reading plus a jump), and drawn at the logs' rate."""
+    drew such readings at a fifth of the logs' rate (1.7 % against 8.6 %); they are off every
+    source now (per cell an absolute value or the own reading plus a jump), and drawn at the
+    logs' rate.  Those 3-10 cm short, within the own tolerance, were drawn (as the logs have
+    them, :func:`_drawn_as_logged`) at 2.0 % against the logs' 7.0 % (2.0 % from the pose
+    noise alone); the excess is now drawn as sub-tolerance jumps, per sensing geometry."""
     from gprobot.gap import recorder
     d = tmp_path / "logs"
     recorder.record(PROGS, fx_mod.parse_spec("side_lobe"), 2, d, seed=11, time_limit_s=60.0)
     ls = replay.load_logs([d])
     train, _, _ = diagnosis.split_runs(ls)
-    _, rows, S, fx1, cells = _training_cells(ls, train, (0.005, 0.0087))
-    rng = np.random.default_rng(0)
-    U = rng.uniform(size=S.shape + (2,))
-    drawn = np.array([[L.draw_reading(fx1, S[k], i, cells[k, i], U[k, i, 0], U[k, i, 1]) for i in range(24)]
-                      for k in range(len(rows))])
-
-    def short(R):
-        return np.mean((S - R > 0.10) & (S - R <= 0.30))
-    logged = short(ls.sonar[rows])
-    assert logged > 0.02                                   # the side lobes show (0.0007 without them)
-    assert 0.7 * logged < short(drawn) < 1.3 * logged
+    tables, info = learn.fit(ls, train, (), parts=("sensing",), pose_sigma=recorder.TRACKER_SIGMA)
+    S, logged, drawn = _drawn_as_logged(ls, train, tables, recorder.TRACKER_SIGMA)
+    assert _off_by(S, logged, -1, 0.10, 0.30) > 0.02           # the side lobes show (0.0000 without them)
+    assert 0.85 < _off_by(S, drawn, -1, 0.10, 0.30) / _off_by(S, logged, -1, 0.10, 0.30) < 1.15
+    assert _off_by(S, logged, -1) > 0.05
+    assert 0.85 < _off_by(S, drawn, -1) / _off_by(S, logged, -1) < 1.15
+    assert _off_by(S, drawn, 1) < 1.3 * _off_by(S, logged, 1)       # and not long (1.3 % in the logs)
+    assert info["sensing"]["sub_jump_cells"] > 0

@@ -33,7 +33,10 @@ from . import closure, replay
 RANGE_EDGES_M = (0.6, 0.9, 1.3, 1.8, 2.5, 3.5)
 INCIDENCE_EDGES_DEG = (20.0, 40.0, 60.0)
 IN_FORCE_EDGES = (1.0, 2.0, 3.0, 5.0, 8.0)
-NEIGHBOUR_MARGIN_M = 0.10     # a neighbour "sees much nearer" when shorter by this much
+#: a neighbour "sees nearer" when its simulated reading is shorter by this much: SUB_JUMP_MIN_M,
+#: where readings 3-10 cm off are told (0.10 m before: a cell with a neighbour 3-10 cm nearer,
+#: where side lobes and cross-talk shorten readings, was pooled with cells with none nearer)
+NEIGHBOUR_MARGIN_M = 0.03
 #: the neighbour condition's bins: neither, only i-1 nearer, only i+1 nearer, both, only +-2
 #: nearer (3 before: +-1 either way, which let a cell draw the FARTHER of the two neighbours
 #: where an echo arrives only from a nearer one: foreign cross-talk 0.25, 0.017 per reading)
@@ -46,6 +49,16 @@ N_QUANTILES = 16
 #: offset, and gprobot's side lobes put 5.3 % of all readings there (0.07 % without them)
 SELF_TOL_M = 0.10
 NB_TOL_M = 0.05
+#: a reading SUB_JUMP_MIN_M..SELF_TOL_M off its own simulated reading is a neighbour's when it
+#: lies within NB_SUB_TOL_M of that neighbour's reading; what is left of such readings beyond
+#: the pose-noise null's share and the neighbour sources' draws (by SUB_JUMP_Z standard errors,
+#: per sensing geometry) is drawn as the own reading plus a *sub-tolerance jump*.  gprobot's side lobes shorten 5 % of all readings by 3-10 cm (6.8 % short, 1.2 % long;
+#: 1.5 % and 1.4 % without side lobes), and one such echo 5.8 cm short turns the robot in a
+#: held-out run (docs/learned.md, Rerun 3).  Below SUB_JUMP_MIN_M the pose noise moves many
+#: readings (5 mm, 0.5 deg: 6.5 % by more than 3 cm), and a cell's shift there is its median
+#: offset.  The neighbour margin is the same value
+SUB_JUMP_MIN_M = 0.03
+NB_SUB_TOL_M = 0.5 * SUB_JUMP_MIN_M
 MIN_CELL = 40                 # samples a cell needs before it stands on its own (else backs off)
 MIN_MOTION_CELL = 100
 PERSIST_RATIO = 3.0           # a source that repeats this many times more often than chance follows the place
@@ -62,6 +75,12 @@ OFFSET_Z = MOTION_Z
 #: ... counting one reading per this many periods of a log: a sonar's consecutive readings see the
 #: same wall from nearly the same pose and are not independent (the replay's window, 1 s)
 OFFSET_BLOCK = replay.HORIZON
+SUB_JUMP_Z = OFFSET_Z
+#: ... counting one reading per this many periods: a sonar's 3-10 cm readings are nearly
+#: independent from ping to ping (side lobes and cross-talk are drawn per ping), and their
+#: indicator's variance inflation over 1 s, 1 + 2 sum of its autocorrelations at lags 1-10, was
+#: 1.7 (side lobe), 1.9 (cross-talk) and 2.9 (dead sonar, the null) in the test suite's logs
+SUB_JUMP_BLOCK = 3
 #: closed-loop re-runs of each held-out case under the learned effect (noise seeds seed..seed+K-1):
 #: the behaviour levels compare their mean with the log (closure's, one number for both)
 BEHAVIOUR_SEEDS = closure.BEHAVIOUR_SEEDS
@@ -157,6 +176,25 @@ def _dims(t: dict) -> tuple[int, int, int, int]:
     return (t["n_sonars"], len(t["range_edges_m"]) + 1, len(t["incidence_edges_rad"]) + 2, t["neighbour_bins"])
 
 
+def _weighted_quantiles(key: np.ndarray, val: np.ndarray, w: np.ndarray, n_keys: int, nq: int) -> np.ndarray:
+    """Per key: the nq quantiles (levels (k+0.5)/nq) of its values weighted by ``w`` (the
+    weighted CDF at each value's mid-weight, interpolated linearly); 0 where a key has none."""
+    pos = w > 0.0
+    key, val, w = key[pos], val[pos], w[pos]
+    order = np.lexsort((val, key))
+    k, v, ww = key[order], val[order], w[order]
+    out = np.zeros((n_keys, nq))
+    bounds = np.flatnonzero(np.diff(np.concatenate([[-1], k, [n_keys]])))
+    lev = (np.arange(nq) + 0.5) / nq
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        tot = ww[a:b].sum()
+        if tot <= 0.0:
+            continue
+        cdf = (np.cumsum(ww[a:b]) - 0.5 * ww[a:b]) / tot
+        out[k[a]] = np.interp(lev, cdf, v[a:b])
+    return out
+
+
 def _group_quantiles(key: np.ndarray, val: np.ndarray, n_keys: int, nq: int) -> tuple[np.ndarray, np.ndarray]:
     """Per key: the count and the nq quantiles (levels (k+0.5)/nq, linear) of its values."""
     order = np.lexsort((val, key))
@@ -190,22 +228,27 @@ def _sources(Lg: np.ndarray, S: np.ndarray, maxr: float) -> tuple[np.ndarray, np
     mode = np.full(Lg.shape, L.MODE_ABS, dtype=np.int64)
     mode[a[0] <= SELF_TOL_M] = 0
     from_nb = (a[0] > SELF_TOL_M) & (nb_err <= NB_TOL_M)
+    # ... and one 3-10 cm off its own that lies within half that of a neighbour's (so nearer the
+    # neighbour's than its own): cross-talk from a neighbour that reads nearly what the sonar reads
+    from_nb |= (a[0] > SUB_JUMP_MIN_M) & (a[0] <= SELF_TOL_M) & (nb_err <= NB_SUB_TOL_M)
     mode[from_nb] = nb[from_nb]
     resid = np.take_along_axis(E, np.minimum(mode, 4)[None], axis=0)[0]
     resid[mode == L.MODE_ABS] = E[0][mode == L.MODE_ABS]
     return mode, resid
 
 
-def _distinguishable(S: np.ndarray) -> np.ndarray:
+def _distinguishable(S: np.ndarray, tol_m: float = SUB_JUMP_MIN_M + NB_SUB_TOL_M) -> np.ndarray:
     """(n, sonars, N_MODES): whether a reading from each source would be told apart from the
-    sonar's own (:func:`_sources` gives a neighbour only beyond SELF_TOL_M of the own reading;
-    absolute values and jumps always count).  A source's share is its share where it can be
-    seen: cross-talk from a neighbour that reads what the sonar reads is there but invisible."""
+    sonar's own: a neighbour's simulated reading more than ``tol_m`` from the own one
+    (:func:`_sources` gives a neighbour a reading 3-10 cm off within 1.5 cm of its reading, so
+    one 4.5 cm off can be told; absolute values and jumps always count).  A source's share is
+    its share where it can be seen: cross-talk from a neighbour that reads what the sonar reads
+    is there but invisible."""
     ns = S.shape[1]
     idx = np.arange(ns)
     D = np.ones(S.shape + (L.N_MODES,), dtype=bool)
     for m, o in enumerate(L.MODE_OFFSETS[1:], start=1):
-        D[:, :, m] = np.abs(S[:, (idx + o) % ns] - S) > SELF_TOL_M
+        D[:, :, m] = np.abs(S[:, (idx + o) % ns] - S) > tol_m
     return D
 
 
@@ -226,6 +269,72 @@ def _iqr(key: np.ndarray, val: np.ndarray, n_keys: int) -> tuple[np.ndarray, np.
     return cnt, q[:, 3] - q[:, 0]
 
 
+def _in_sub_band(resid: np.ndarray) -> np.ndarray:
+    a = np.abs(resid)
+    return (a > SUB_JUMP_MIN_M) & (a <= SELF_TOL_M)
+
+
+def _sub_jumps(key: np.ndarray, own: np.ndarray, off_own: np.ndarray, off_own_n: np.ndarray, cnt: np.ndarray,
+               nk: int, nb_delta: list, nb_probs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per cell: the share of its readings that are sub-tolerance jumps (:data:`SUB_JUMP_MIN_M`),
+    short and long apart.  Each is the logs' share of readings 3-10 cm off their own simulated
+    one (``off_own``, any source) less the pose-noise null's (``off_own_n``) and less what the
+    cell's neighbour sources already draw there (``nb_probs``: per cell, the shares of sources
+    1-4; ``nb_delta``: per reading, each neighbour's simulated reading less the own one), kept
+    beyond SUB_JUMP_Z standard errors (SUB_JUMP_BLOCK).  Also the weight of each own-source
+    reading in the band, per cell and side (0 short, 1 long): its side's excess over its side's
+    own-source share, for the jump table."""
+    n = np.maximum(cnt, 1).astype(float)
+    n_eff = np.maximum(cnt / SUB_JUMP_BLOCK, 1.0)
+    sub = np.zeros(nk)
+    w = np.zeros((nk, 2))
+    for side, sign in enumerate((-1.0, 1.0)):
+        band = _in_sub_band(off_own) & (sign * off_own > 0.0)
+        band_n = _in_sub_band(off_own_n) & (sign * off_own_n > 0.0)
+        s_log = np.bincount(key[band], minlength=nk) / n
+        s_own = np.bincount(key[band & own], minlength=nk) / n
+        s_null = np.bincount(key[band_n], minlength=nk) / n
+        drawn = sum(nb_probs[key, m] * (_in_sub_band(d) & (sign * d > 0.0)) for m, d in enumerate(nb_delta))
+        s_nb = np.bincount(key, weights=drawn, minlength=nk) / n
+        se = np.sqrt((s_log * (1.0 - s_log) + s_null * (1.0 - s_null)) / n_eff)
+        ex = np.minimum(s_log - s_null - s_nb, s_own)
+        keep = (ex > SUB_JUMP_Z * se) & (cnt > 0)
+        sub += np.where(keep, ex, 0.0)
+        w[:, side] = np.where(keep, ex / np.maximum(s_own, 1e-12), 0.0)
+    return sub, w
+
+
+def _add_sub_jumps(out: np.ndarray, c: np.ndarray, geo: np.ndarray, geo_of_cell: np.ndarray, own: np.ndarray,
+                   off_own: np.ndarray, off_own_n: np.ndarray, nb_delta: list, resid: np.ndarray, n_geo: int,
+                   nq: int, eligible: np.ndarray) -> np.ndarray:
+    """Add the sub-tolerance jumps to the fitted cells ``out`` (in place); returns each cell's
+    added share.  They are estimated per sensing geometry (``geo``, per reading: range,
+    incidence and neighbours, pooled over the healthy sonars), where a side lobe or a near
+    neighbour's echo shows; a cell's own counts are too few (gprobot side lobe: the cell that
+    turns a held-out run holds 54 training readings, a third of them 3-10 cm short, below
+    3 s.e.).  A cell's jump table becomes the mixture of its far jumps and its geometry's 3-10 cm
+    readings, each weighted by its share.  Only ``eligible`` cells get them (not the odd sonars')."""
+    nb_probs = out[c, 1:L.MODE_ABS]                    # per reading: its cell's neighbour shares
+    cnt = np.bincount(geo, minlength=n_geo)
+    sub_g, w_g = _sub_jumps(geo, own, off_own, off_own_n, cnt, n_geo, nb_delta, nb_probs)
+    w = np.where(own & _in_sub_band(off_own), w_g[geo, (off_own > 0.0).astype(np.int64)], 0.0)
+    band_q = _weighted_quantiles(geo[w > 0.0], resid[w > 0.0], w[w > 0.0], n_geo, nq)
+    sub = np.where(eligible, sub_g[geo_of_cell], 0.0)
+    has = np.flatnonzero(sub > 0.0)
+    jt = slice(L.N_MODES + 2 * nq, L.N_MODES + 3 * nq)
+    p_far = out[has, L.MODE_JUMP]
+    vals = np.concatenate([out[has, jt], band_q[geo_of_cell[has]]], axis=1)          # (cells, 2 nq)
+    wts = np.concatenate([np.repeat(p_far[:, None], nq, axis=1), np.repeat(sub[has, None], nq, axis=1)], axis=1)
+    rows = np.repeat(np.arange(len(has)), 2 * nq)
+    out[has, jt] = _weighted_quantiles(rows, vals.ravel(), wts.ravel(), len(has), nq)
+    out[has, L.MODE_JUMP] += sub[has]
+    other = out[has, 1:L.N_MODES]
+    other /= np.maximum(other.sum(axis=1, keepdims=True), 1.0)
+    out[has, 1:L.N_MODES] = other
+    out[has, 0] = 1.0 - other.sum(axis=1)
+    return np.where(sub > 0.0, sub, 0.0)
+
+
 def fit_sensing(ls: replay.LogSet, rows: np.ndarray, base_fx: np.ndarray, tables: dict,
                 pose_sigma: tuple[float, float] = (0.0, 0.0), seed: int = 0) -> tuple[np.ndarray, dict]:
     """The sensing tables from the logged readings at ``rows`` against the base simulator.
@@ -239,6 +348,10 @@ def fit_sensing(ls: replay.LogSet, rows: np.ndarray, base_fx: np.ndarray, tables
     range noise is the library's ``noise`` effect, and the rest of the spread follows the
     geometry (a cone sampled differently, pose noise), so drawing it at random would
     flip decisions the real sensor takes the same way every time.
+
+    A reading 3-10 cm off its own that lies within 1.5 cm of a neighbour's is that
+    neighbour's; the rest of such readings beyond the pose-noise null's share become
+    sub-tolerance jumps (:func:`_add_sub_jumps`, only with a null: ``pose_sigma`` > 0).
 
     ``pose_sigma`` (m, rad): the noise of the logged poses (the diagnosis's tracker
     estimate).  Edges make pose noise look like neighbours' or absolute readings; the same
@@ -256,6 +369,10 @@ def fit_sensing(ls: replay.LogSet, rows: np.ndarray, base_fx: np.ndarray, tables
            ls.rp[kernel.RP_RADIUS], ls.rp[kernel.RP_MAX_TR], fx, cells)
     mode, resid = _sources(Lg, S, maxr)
     seen = _distinguishable(S).reshape(-1, L.N_MODES)      # per flat reading and source
+    # (persistence counts a neighbour only where it reads otherwise by more than the own tolerance:
+    # whether a reading 3-10 cm off lies within 1.5 cm of a neighbour's follows the geometry, so
+    # those readings repeat from period to period as the geometry does, not the place)
+    seen_far = _distinguishable(S, SELF_TOL_M).reshape(-1, L.N_MODES)
     null = pose_sigma[0] > 0.0 or pose_sigma[1] > 0.0
     pose_spread = None
     if null:
@@ -270,6 +387,8 @@ def fit_sensing(ls: replay.LogSet, rows: np.ndarray, base_fx: np.ndarray, tables
         heard_n = [(_sources(S[:, (idx + o) % ns], S_null, maxr)[0].ravel() == m) & seen_n[:, m]
                    for m, o in enumerate(L.MODE_OFFSETS[1:], start=1)]
         pose_spread = (S_null - S).ravel()        # what the pose noise alone does to a reading
+        nb_delta = [(S[:, (idx + o) % ns] - S).ravel() for o in L.MODE_OFFSETS[1:]]
+        off_own, off_own_n = (Lg - S).ravel(), (S - S_null).ravel()
     # back off from (sonar, range, incidence, neighbours) to (sonar, range, neighbours), (sonar, range),
     # then over all sonars (range, incidence, neighbours), (range): never across range bins, since
     # a residual means something only at its range
@@ -390,17 +509,17 @@ def fit_sensing(ls: replay.LogSet, rows: np.ndarray, base_fx: np.ndarray, tables
         # because the geometry does, not the place.
         key_p, key_p2 = np.roll(key, n_sonar_shift), np.roll(key, 2 * n_sonar_shift)
         m_prev, m_prev2 = np.roll(m_lev, n_sonar_shift), np.roll(m_lev, 2 * n_sonar_shift)
-        seen_p = np.roll(seen, n_sonar_shift, axis=0)
+        seen_p = np.roll(seen_far, n_sonar_shift, axis=0)
         pair = prev_ok & (key == key_p)
         npair = np.bincount(key[pair], minlength=nk)
-        st = pair & (m_prev != 0) & seen[ar, m_prev]
+        st = pair & (m_prev != 0) & seen_far[ar, m_prev]
         # (each rate shrunk towards the cell's share of those sources by MIN_BREAKS periods'
         # worth: a persistent source breaks rarely, so its second rate rests on few periods)
         p_other = probs_lev[:, 1:].sum(axis=1)
         n_st = np.bincount(key[st], minlength=nk)
         stay = (np.bincount(key[st & (m_lev == m_prev)], minlength=nk) + MIN_BREAKS * p_other) / (n_st + MIN_BREAKS)
         br = pair & prev2_ok & (key_p == key_p2) & (m_prev2 != 0) & (m_prev != m_prev2) \
-            & seen[ar, m_prev2] & seen_p[ar, m_prev2]
+            & seen_far[ar, m_prev2] & seen_p[ar, m_prev2]
         n_br = np.bincount(key[br], minlength=nk)
         back = (np.bincount(key[br & (m_lev == m_prev2)], minlength=nk) + MIN_BREAKS * p_other) / (n_br + MIN_BREAKS)
         persistent = (npair >= MIN_CELL) & (stay > PERSIST_RATIO * back) & (p_other > 0.01)
@@ -417,6 +536,13 @@ def fit_sensing(ls: replay.LogSet, rows: np.ndarray, base_fx: np.ndarray, tables
         out[take, L.N_MODES + 2 * nq:L.N_MODES + 3 * nq] = qj[g]
         out[take, -1] = persistent[g]
         chosen[take] = lev
+    sub_out = np.zeros(sizes[0])
+    if null:
+        # sub-tolerance jumps, per geometry (range, incidence, neighbours) over the healthy sonars
+        # (:func:`_add_sub_jumps`)
+        geo = np.where(odd_sonar[i_of], sizes[4], levels[4])
+        sub_out = _add_sub_jumps(out, c, geo, full_keys[4], m_flat == 0, off_own, off_own_n, nb_delta,
+                                 res_flat, sizes[4] + 1, nq, ~odd_sonar[fi])
     names = ("self", "sonar-1", "sonar+1", "sonar-2", "sonar+2", "far")
     sv = seen.reshape(-1, L.N_MODES)
     info = {"samples": int(len(c)), "source_share": {name: float((m_flat == q).mean()) for q, name in enumerate(names)},
@@ -430,6 +556,8 @@ def fit_sensing(ls: replay.LogSet, rows: np.ndarray, base_fx: np.ndarray, tables
             "odd_sonars": [int(i) + 1 for i in np.flatnonzero(odd_sonar)],
             "pose_sigma": [float(pose_sigma[0]), float(pose_sigma[1])],
             "persistent_cells": int(out[:, -1].sum()),
+            "sub_jump_cells": int((sub_out > 0.0).sum()),
+            "sub_jump_share": float(sub_out[c].mean()),       # over the training readings
             "null_source_share": None if not null else
             {name: float((mode_n.ravel() == q).mean()) for q, name in enumerate(names)}}
     return out.ravel(), info
