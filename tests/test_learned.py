@@ -307,6 +307,19 @@ def _drawn_as_logged(ls, train, tables, sigma, seed=1):
     return S, ls.sonar[rows], drawn
 
 
+def _fitted_as_logged(tmp_path, spec, seed):
+    """Record gprobot's logs under ``spec`` (60 s, tracker noise), fit the sensing tables on the
+    training runs at that noise, and draw them as the logs have them: ``(S, logged, drawn,
+    fit info)``."""
+    from gprobot.gap import recorder
+    d = tmp_path / "logs"
+    recorder.record(PROGS, fx_mod.parse_spec(spec), 2, d, seed=seed, time_limit_s=60.0)
+    ls = replay.load_logs([d])
+    train, _, _ = diagnosis.split_runs(ls)
+    tables, info = learn.fit(ls, train, (), parts=("sensing",), pose_sigma=recorder.TRACKER_SIGMA)
+    return (*_drawn_as_logged(ls, train, tables, recorder.TRACKER_SIGMA), info)
+
+
 def _off_by(S, R, sign, lo=None, hi=None):
     """Share of readings ``R`` lo..hi (default: 3-10 cm) short (sign -1) or long (+1) of ``S``."""
     lo = learn.SUB_JUMP_MIN_M if lo is None else lo
@@ -348,13 +361,7 @@ def test_crosstalk_from_a_neighbour_that_reads_nearly_the_same_is_drawn_from_it(
     reading 3-10 cm off that lies within 1.5 cm of a neighbour's is now that neighbour's, and
     its share is counted where the neighbour reads otherwise by 4.5 cm: drawn at the logs'
     rate, from the neighbour, with no sub-tolerance jumps."""
-    from gprobot.gap import recorder
-    d = tmp_path / "logs"
-    recorder.record(PROGS, fx_mod.parse_spec("crosstalk:p=0.4"), 2, d, seed=9, time_limit_s=60.0)
-    ls = replay.load_logs([d])
-    train, _, _ = diagnosis.split_runs(ls)
-    tables, info = learn.fit(ls, train, (), parts=("sensing",), pose_sigma=recorder.TRACKER_SIGMA)
-    S, logged, drawn = _drawn_as_logged(ls, train, tables, recorder.TRACKER_SIGMA)
+    S, logged, drawn, info = _fitted_as_logged(tmp_path, "crosstalk:p=0.4", 9)
     for sign in (-1, 1):
         assert _off_by(S, logged, sign) > 0.04
         assert 0.85 < _off_by(S, drawn, sign) / _off_by(S, logged, sign) < 1.15
@@ -419,13 +426,7 @@ def test_side_lobe_echoes_off_every_source_are_drawn(tmp_path):
     logs' rate.  Those 3-10 cm short, within the own tolerance, were drawn (as the logs have
     them, :func:`_drawn_as_logged`) at 2.0 % against the logs' 7.0 % (2.0 % from the pose
     noise alone); the excess is now drawn as sub-tolerance jumps, per sensing geometry."""
-    from gprobot.gap import recorder
-    d = tmp_path / "logs"
-    recorder.record(PROGS, fx_mod.parse_spec("side_lobe"), 2, d, seed=11, time_limit_s=60.0)
-    ls = replay.load_logs([d])
-    train, _, _ = diagnosis.split_runs(ls)
-    tables, info = learn.fit(ls, train, (), parts=("sensing",), pose_sigma=recorder.TRACKER_SIGMA)
-    S, logged, drawn = _drawn_as_logged(ls, train, tables, recorder.TRACKER_SIGMA)
+    S, logged, drawn, info = _fitted_as_logged(tmp_path, "side_lobe", 11)
     assert _off_by(S, logged, -1, 0.10, 0.30) > 0.02           # the side lobes show (0.0000 without them)
     assert 0.85 < _off_by(S, drawn, -1, 0.10, 0.30) / _off_by(S, logged, -1, 0.10, 0.30) < 1.15
     assert _off_by(S, logged, -1) > 0.05
