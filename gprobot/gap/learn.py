@@ -178,7 +178,8 @@ def _dims(t: dict) -> tuple[int, int, int, int]:
 
 def _weighted_quantiles(key: np.ndarray, val: np.ndarray, w: np.ndarray, n_keys: int, nq: int) -> np.ndarray:
     """Per key: the nq quantiles (levels (k+0.5)/nq) of its values weighted by ``w`` (the
-    weighted CDF at each value's mid-weight, interpolated linearly); 0 where a key has none."""
+    weighted CDF at each value's mid-weight, interpolated linearly); 0 where a key has none.
+    Values of weight 0 are left out."""
     pos = w > 0.0
     key, val, w = key[pos], val[pos], w[pos]
     order = np.lexsort((val, key))
@@ -305,8 +306,8 @@ def _sub_jumps(key: np.ndarray, own: np.ndarray, off_own: np.ndarray, off_own_n:
 
 
 def _add_sub_jumps(out: np.ndarray, c: np.ndarray, geo: np.ndarray, geo_of_cell: np.ndarray, own: np.ndarray,
-                   off_own: np.ndarray, off_own_n: np.ndarray, nb_delta: list, resid: np.ndarray, n_geo: int,
-                   nq: int, eligible: np.ndarray) -> np.ndarray:
+                   off_own: np.ndarray, off_own_n: np.ndarray, nb_delta: list, n_geo: int, nq: int,
+                   eligible: np.ndarray) -> np.ndarray:
     """Add the sub-tolerance jumps to the fitted cells ``out`` (in place); returns each cell's
     added share.  They are estimated per sensing geometry (``geo``, per reading: range,
     incidence and neighbours, pooled over the healthy sonars), where a side lobe or a near
@@ -318,7 +319,7 @@ def _add_sub_jumps(out: np.ndarray, c: np.ndarray, geo: np.ndarray, geo_of_cell:
     cnt = np.bincount(geo, minlength=n_geo)
     sub_g, w_g = _sub_jumps(geo, own, off_own, off_own_n, cnt, n_geo, nb_delta, nb_probs)
     w = np.where(own & _in_sub_band(off_own), w_g[geo, (off_own > 0.0).astype(np.int64)], 0.0)
-    band_q = _weighted_quantiles(geo[w > 0.0], resid[w > 0.0], w[w > 0.0], n_geo, nq)
+    band_q = _weighted_quantiles(geo, off_own, w, n_geo, nq)         # (weight 0: left out)
     sub = np.where(eligible, sub_g[geo_of_cell], 0.0)
     has = np.flatnonzero(sub > 0.0)
     jt = slice(L.N_MODES + 2 * nq, L.N_MODES + 3 * nq)
@@ -542,7 +543,7 @@ def fit_sensing(ls: replay.LogSet, rows: np.ndarray, base_fx: np.ndarray, tables
         # (:func:`_add_sub_jumps`)
         geo = np.where(odd_sonar[i_of], sizes[4], levels[4])
         sub_out = _add_sub_jumps(out, c, geo, full_keys[4], m_flat == 0, off_own, off_own_n, nb_delta,
-                                 res_flat, sizes[4] + 1, nq, ~odd_sonar[fi])
+                                 sizes[4] + 1, nq, ~odd_sonar[fi])
     names = ("self", "sonar-1", "sonar+1", "sonar-2", "sonar+2", "far")
     sv = seen.reshape(-1, L.N_MODES)
     info = {"samples": int(len(c)), "source_share": {name: float((m_flat == q).mean()) for q, name in enumerate(names)},
