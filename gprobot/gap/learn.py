@@ -270,6 +270,13 @@ def _iqr(key: np.ndarray, val: np.ndarray, n_keys: int) -> tuple[np.ndarray, np.
     return cnt, q[:, 3] - q[:, 0]
 
 
+def _own_takes_the_rest(other: np.ndarray) -> np.ndarray:
+    """A cell's source probabilities from the shares of the sources other than the own reading
+    (scaled down where they sum over 1); the own reading takes what is left."""
+    other = other / np.maximum(other.sum(axis=1, keepdims=True), 1.0)
+    return np.concatenate([1.0 - other.sum(axis=1, keepdims=True), other], axis=1)
+
+
 def _in_sub_band(resid: np.ndarray) -> np.ndarray:
     a = np.abs(resid)
     return (a > SUB_JUMP_MIN_M) & (a <= SELF_TOL_M)
@@ -299,7 +306,7 @@ def _sub_jumps(key: np.ndarray, own: np.ndarray, off_own: np.ndarray, off_own_n:
         s_nb = np.bincount(key, weights=drawn, minlength=nk) / n
         se = np.sqrt((s_log * (1.0 - s_log) + s_null * (1.0 - s_null)) / n_eff)
         ex = np.minimum(s_log - s_null - s_nb, s_own)
-        keep = (ex > SUB_JUMP_Z * se) & (cnt > 0)
+        keep = ex > SUB_JUMP_Z * se
         sub += np.where(keep, ex, 0.0)
         w[:, side] = np.where(keep, ex / np.maximum(s_own, 1e-12), 0.0)
     return sub, w
@@ -329,11 +336,8 @@ def _add_sub_jumps(out: np.ndarray, c: np.ndarray, geo: np.ndarray, geo_of_cell:
     rows = np.repeat(np.arange(len(has)), 2 * nq)
     out[has, jt] = _weighted_quantiles(rows, vals.ravel(), wts.ravel(), len(has), nq)
     out[has, L.MODE_JUMP] += sub[has]
-    other = out[has, 1:L.N_MODES]
-    other /= np.maximum(other.sum(axis=1, keepdims=True), 1.0)
-    out[has, 1:L.N_MODES] = other
-    out[has, 0] = 1.0 - other.sum(axis=1)
-    return np.where(sub > 0.0, sub, 0.0)
+    out[has, :L.N_MODES] = _own_takes_the_rest(out[has, 1:L.N_MODES])
+    return sub
 
 
 def fit_sensing(ls: replay.LogSet, rows: np.ndarray, base_fx: np.ndarray, tables: dict,
@@ -478,9 +482,7 @@ def fit_sensing(ls: replay.LogSet, rows: np.ndarray, base_fx: np.ndarray, tables
                 h_m = np.bincount(key[heard_n[m - 1]], minlength=nk)
                 eff = np.where(n_m >= MIN_SEEN, h_m / np.maximum(n_m, 1), 1.0)
                 probs_lev[:, m] /= np.clip(eff, EFFICIENCY_MIN, 1.0)
-        other = probs_lev[:, 1:]
-        other = other / np.maximum(other.sum(axis=1, keepdims=True), 1.0)      # shares of seen sources may sum > 1
-        probs_lev = np.concatenate([1.0 - other.sum(axis=1, keepdims=True), other], axis=1)
+        probs_lev = _own_takes_the_rest(probs_lev[:, 1:])       # shares of seen sources may sum > 1
         near = m_lev < L.MODE_ABS
         med, med_se = _median_se(key[near], res_flat[near], nk, nq)
         if null:
